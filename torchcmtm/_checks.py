@@ -1,0 +1,47 @@
+"""Argument checks shared by the public functions (cheap, no host synchronisation)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def as_state(model, q, qd=None, qdd=None) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
+    """Validate ``q (*B, nq)``, ``qd``, ``qdd (*B, nv)`` against ``model``.
+
+    Missing ``qd``/``qdd`` are zeros.  Returns the tensors and the broadcast batch shape.
+    Raises TypeError for non-tensors and wrong dtypes/devices, ValueError for wrong shapes.
+    """
+    q = _tensor("q", q, model, model.nq)
+    qd = torch.zeros_like(q) if qd is None else _tensor("qd", qd, model, model.nv)
+    qdd = torch.zeros_like(qd) if qdd is None else _tensor("qdd", qdd, model, model.nv)
+    try:
+        batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1],
+                                       model.R_off.shape[:-3], model.mass.shape[:-1])
+    except RuntimeError:
+        raise ValueError(
+            "q, qd, qdd and the model's parameters have batch shapes that do not broadcast: "
+            f"q {tuple(q.shape[:-1])}, qd {tuple(qd.shape[:-1])}, qdd {tuple(qdd.shape[:-1])}, "
+            f"model {tuple(model.R_off.shape[:-3])}") from None
+    return q, qd, qdd, batch
+
+
+def _tensor(name: str, x, model, n: int) -> Tensor:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (*B, {n}), got {type(x).__name__}")
+    if x.dtype != model.dtype:
+        raise TypeError(f"{name} has dtype {x.dtype}, but the model is {model.dtype}; "
+                        f"convert one of them (model.to(dtype=...) or {name}.to(...))")
+    if x.device != model.device:
+        raise TypeError(f"{name} is on {x.device}, but the model is on {model.device}")
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"{name} must have shape (*B, {n}) for model {model.name!r}, "
+                         f"got {tuple(x.shape)}")
+    return x
+
+
+def as_vector(name: str, x, model, n: int) -> Tensor:
+    """A tensor ``(*, n)`` in the model's dtype/device from a tensor or a sequence."""
+    if not isinstance(x, Tensor):
+        x = torch.as_tensor(x, dtype=model.dtype, device=model.device)
+    return _tensor(name, x, model, n)

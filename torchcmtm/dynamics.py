@@ -1,0 +1,94 @@
+"""Inverse dynamics: link inertial forces, joint constraint forces, torques (eqs. 13, 38, 39).
+
+Gravity enters as the base acceleration: the base CMTM is ``X_0 = X(E, 0, [-g; 0])``.
+Joint wrenches are accumulated from the leaves to the root level by level.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
+from .model import Model
+from .spatial import apply_A_invT, cross_motion_T, vec
+
+GRAVITY = (0.0, 0.0, -9.81)
+
+
+class Dynamics(NamedTuple):
+    """Inverse dynamics results, in model order.
+
+    tau (*B, nv): joint torques/forces (eq. 39).
+    f_joint (*B, L, 6): wrench ``f_j^{p(j)}`` transmitted by each joint, in the link frame
+        (eq. 38; Pinocchio's ``data.f``).
+    f_link (*B, L, 6): inertial force of each link ``M vd - [v .]^T M v - f_ext`` (eq. 13).
+    kin: the :class:`~torchcmtm.kinematics.Kinematics` used (``vd`` includes gravity).
+    """
+
+    tau: Tensor
+    f_joint: Tensor
+    f_link: Tensor
+    kin: Kinematics
+
+
+def link_forces(M: Tensor, v: Tensor, vd: Tensor, f_ext: Tensor | None = None) -> Tensor:
+    """Rigid-body equation (13): ``f = M vd - [v .]^T M v`` (minus external wrenches).
+
+    M (*, L, 6, 6), v, vd (*, L, 6) local; f_ext (*, L, 6) local wrenches applied to the
+    links, or None.  Returns (*, L, 6).
+    """
+    Mv = (M @ v[..., None])[..., 0]
+    f = (M @ vd[..., None])[..., 0] - cross_motion_T(v, Mv)
+    return f if f_ext is None else f - f_ext
+
+
+def joint_forces(model: Model, kin: Kinematics, f_link: Tensor) -> Tensor:
+    """Joint constraint forces ``f_j^{p(j)} = f_j + sum_{k in C(j)} (A_k^j)^{-T} f_k^j``.
+
+    Eq. (38), accumulated from the deepest level to the root level.  f_link (*B, L, 6)
+    -> (*B, L, 6), each in its own link frame.
+    """
+    batch = torch.broadcast_shapes(f_link.shape[:-2], kin.R_rel.shape[:-3])
+    f = to_levels(model, f_link.expand(batch + f_link.shape[-2:]), -2)
+    Rr, pr = to_levels(model, kin.R_rel, -3), to_levels(model, kin.p_rel, -2)
+    for d in range(model.n_levels - 1, 0, -1):
+        to_parent = vec(apply_A_invT, Rr[d], pr[d], f[d])
+        f[d - 1] = f[d - 1].index_add(-2, model.level_parent[d], to_parent)
+    return from_levels(model, f, -2)
+
+
+def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
+                     qdd: Tensor | None = None, gravity=GRAVITY,
+                     f_ext: Tensor | None = None) -> Dynamics:
+    """Joint torques, joint wrenches and link forces of a state (eqs. 13, 38, 39).
+
+    Args:
+        model: the kinematic tree.
+        q: (*B, nq); qd, qdd: (*B, nv) as in :func:`~torchcmtm.forward_kinematics`.
+        gravity: (3,) or (*B, 3) world gravity; None for none.
+        f_ext: (*B, L, 6) external wrenches on the links, in the link frames (as
+            Pinocchio's ``fext``), or None.
+
+    Returns:
+        :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``,
+        ``f_joint`` equals ``data.f``.
+    """
+    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
+    if f_ext is not None:
+        if not isinstance(f_ext, Tensor) or f_ext.shape[-2:] != (model.n_links, 6):
+            shape = tuple(f_ext.shape) if isinstance(f_ext, Tensor) else type(f_ext).__name__
+            raise ValueError(f"f_ext must be a tensor of shape (*B, {model.n_links}, 6), "
+                             f"got {shape}")
+        if f_ext.dtype != model.dtype or f_ext.device != model.device:
+            raise TypeError(f"f_ext must have the model's dtype {model.dtype} and device "
+                            f"{model.device}, got {f_ext.dtype} on {f_ext.device}")
+    f_link = link_forces(model.M(), kin.v, kin.vd, f_ext)
+    f_joint = joint_forces(model, kin, f_link)
+    tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
+    return Dynamics(tau, f_joint, f_link, kin)
+
+
+__all__ = ["Dynamics", "inverse_dynamics", "link_forces", "joint_forces", "GRAVITY"]

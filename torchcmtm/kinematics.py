@@ -1,0 +1,205 @@
+"""Forward kinematics of pose, velocity and acceleration by CMTM products (eqs. 40-48).
+
+Every link's CMTM is ``X_j = X_{p(j)} X_j^{p(j)}`` (eq. 40) with the joint CMTM
+``X_j^{p(j)} = X(A_j^{p(j)}, K_j psi_j, K_j psidot_j)`` (eqs. 34, 37).  Decoded, the product
+is the pose chain (eq. 44, corrected), the velocity recursion (eq. 46) and the acceleration
+recursion (eq. 48).  The recursion runs level by level over the tree: one Python iteration
+per tree depth, all links of a level at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from ._checks import as_state, as_vector
+from .model import JointType, Model
+from .spatial import apply_A_inv, cross_motion, skew, so3_exp, vec
+
+
+class Kinematics(NamedTuple):
+    """Link motion, in model order.
+
+    R (*B, L, 3, 3), p (*B, L, 3): world pose of each link frame (``data.oMi``).
+    v, vd (*B, L, 6): local twist and its time derivative (``data.v``, ``data.a`` of
+        Pinocchio, LOCAL); ``vd`` includes the base acceleration ``[-g; 0]`` when the
+        kinematics were computed for dynamics.
+    R_rel (*B, L, 3, 3), p_rel (*B, L, 3): joint pose ``A_j^{p(j)}`` in the parent frame.
+    v_rel, a_rel (*B, L, 6): joint twist ``K_j psi_j`` and acceleration ``K_j psidot_j``.
+    """
+
+    R: Tensor
+    p: Tensor
+    v: Tensor
+    vd: Tensor
+    R_rel: Tensor
+    p_rel: Tensor
+    v_rel: Tensor
+    a_rel: Tensor
+
+
+class FrameMotion(NamedTuple):
+    """Motion of named frames: R (*B, F, 3, 3), p (*B, F, 3), v, vd (*B, F, 6) local."""
+
+    R: Tensor
+    p: Tensor
+    v: Tensor
+    vd: Tensor
+
+
+def joint_transforms(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
+    """Joint motion ``exp([(K_i q_i) .])`` of every link as ``(R_J, p_J)``.
+
+    q: (*B, nq) -> R_J (*B, L, 3, 3), p_J (*B, L, 3), vectorised per joint type.
+    """
+    Rs, ps = [], []
+    batch = q.shape[:-1]
+    for t, dofs in model.type_dofs.items():
+        qt = q[..., dofs]  # (*B, n, nv_t)
+        n = dofs.shape[0]
+        if t == JointType.REVOLUTE:
+            axis = model.axis[model.type_links[t]]
+            Ka = skew(axis)
+            s, c = torch.sin(qt)[..., None], torch.cos(qt)[..., None]
+            eye = torch.eye(3, dtype=q.dtype, device=q.device)
+            Rs.append(eye + s * Ka + (1 - c) * (Ka @ Ka))
+            ps.append(torch.zeros(batch + (n, 3), dtype=q.dtype, device=q.device))
+        elif t == JointType.PRISMATIC:
+            axis = model.axis[model.type_links[t]]
+            Rs.append(torch.eye(3, dtype=q.dtype, device=q.device).expand(batch + (n, 3, 3)))
+            ps.append(qt * axis)
+        elif t == JointType.SPHERICAL:
+            Rs.append(so3_exp(qt))
+            ps.append(torch.zeros(batch + (n, 3), dtype=q.dtype, device=q.device))
+        else:
+            Rs.append(so3_exp(qt[..., 3:]))
+            ps.append(qt[..., :3])
+    R_J, p_J = torch.cat(Rs, dim=-3), torch.cat(ps, dim=-2)
+    if len(Rs) > 1:
+        R_J = R_J.index_select(-3, model.type_order_inv)
+        p_J = p_J.index_select(-2, model.type_order_inv)
+    return R_J, p_J
+
+
+def to_levels(model: Model, x: Tensor, dim: int) -> list[Tensor]:
+    """Split a per-link tensor (links along ``dim``) into per-level slices."""
+    if not model.level_order_is_identity:
+        x = x.index_select(dim, model.level_order)
+    return [x.narrow(dim, s, e - s) for s, e in model.levels]
+
+
+def from_levels(model: Model, parts: list[Tensor], dim: int) -> Tensor:
+    """Inverse of :func:`to_levels`."""
+    x = torch.cat(parts, dim=dim)
+    if not model.level_order_is_identity:
+        x = x.index_select(dim, model.level_order_inv)
+    return x
+
+
+def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None
+               ) -> Kinematics:
+    """CMTM chain ``X_j = X_{p(j)} X_j^{p(j)}`` with base ``X_0 = X(E, 0, base_acc)``.
+
+    Unchecked core of :func:`forward_kinematics`.  q (*B, nq), qd, qdd (*B, nv),
+    base_acc (*B, 6) or None (zero).
+    """
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    if base_acc is not None:
+        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
+    L = model.n_links
+    R_J, p_J = joint_transforms(model, q)
+    R_rel = model.R_off @ R_J
+    p_rel = model.p_off + (model.R_off @ p_J[..., None])[..., 0]
+    v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
+    a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
+    R_rel = R_rel.expand(batch + (L, 3, 3))
+    p_rel, v_rel, a_rel = (x.expand(batch + x.shape[-2:]) for x in (p_rel, v_rel, a_rel))
+    Rr, pr, vr, ar = (to_levels(model, x, d) for x, d in
+                      ((R_rel, -3), (p_rel, -2), (v_rel, -2), (a_rel, -2)))
+    Rs, ps, vs, vds = [], [], [], []
+    for d in range(model.n_levels):
+        if d == 0:
+            R, p, v = Rr[0], pr[0], vr[0]
+            vd = ar[0]
+            if base_acc is not None:
+                vd = vd + vec(apply_A_inv, Rr[0], pr[0], base_acc[..., None, :])
+        else:
+            idx = model.level_parent[d]
+            Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
+            vp, vdp = vs[-1].index_select(-2, idx), vds[-1].index_select(-2, idx)
+            R = Rp @ Rr[d]                                           # eq. 44
+            p = pp + (Rp @ pr[d][..., None])[..., 0]
+            vp_local = vec(apply_A_inv, Rr[d], pr[d], vp)            # A_j^{i -1} v_i
+            v = vr[d] + vp_local                                     # eq. 46
+            vd = ar[d] + vec(apply_A_inv, Rr[d], pr[d], vdp) + cross_motion(vp_local, vr[d])
+        Rs.append(R)
+        ps.append(p)
+        vs.append(v)
+        vds.append(vd)                                               # eq. 48
+    return Kinematics(from_levels(model, Rs, -3), from_levels(model, ps, -2),
+                      from_levels(model, vs, -2), from_levels(model, vds, -2),
+                      R_rel, p_rel, v_rel, a_rel)
+
+
+def forward_kinematics(model: Model, q: Tensor, qd: Tensor | None = None,
+                       qdd: Tensor | None = None) -> Kinematics:
+    """World pose, local velocity and local acceleration of every link (eqs. 40-48).
+
+    Args:
+        model: the kinematic tree.
+        q: (*B, nq) joint coordinates (rotation vectors for spherical/free joints).
+        qd: (*B, nv) joint velocities psi (local angular velocity for spherical joints,
+            local twist for a free root); zeros if None.
+        qdd: (*B, nv) their time derivatives psidot; zeros if None.
+
+    Returns:
+        :class:`Kinematics` with ``R (*B, L, 3, 3)``, ``p (*B, L, 3)`` (Pinocchio's
+        ``data.oMi[1:]``), ``v``, ``vd (*B, L, 6)`` (``data.v``, ``data.a``: the pure
+        kinematic acceleration, no gravity).
+    """
+    return kinematics(model, q, qd, qdd, None)
+
+
+def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameMotion:
+    """Pose, local velocity and acceleration of named frames from link kinematics.
+
+    A frame rigidly attached to link l at ``(R_f, p_f)`` has ``X_f = X_l X(A_f, 0, 0)``, so
+    ``v_f = A_f^{-1} v_l`` and ``vd_f = A_f^{-1} vd_l`` (eqs. 46, 48 with no joint motion).
+    Frames on the world (a fixed root's merged links) are at rest.
+    """
+    missing = [f for f in frames if f not in model.frames]
+    if missing:
+        raise KeyError(f"unknown frame names {missing}; known frames: {sorted(model.frames)}")
+    fr = [model.frames[f] for f in frames]
+    dt, dev = kin.R.dtype, kin.R.device
+    Rf = torch.stack([f.R for f in fr]).to(dt)
+    pf = torch.stack([f.p for f in fr]).to(dt)
+    batch = kin.R.shape[:-3]
+    links = torch.tensor([max(f.link, 0) for f in fr], dtype=torch.long, device=dev)
+    on_world = torch.tensor([f.link < 0 for f in fr], device=dev)
+    eye = torch.eye(3, dtype=dt, device=dev)
+    Rl = torch.where(on_world[:, None, None], eye, kin.R.index_select(-3, links))
+    pl = torch.where(on_world[:, None], 0.0, kin.p.index_select(-2, links))
+    vl = torch.where(on_world[:, None], 0.0, kin.v.index_select(-2, links))
+    vdl = torch.where(on_world[:, None], 0.0, kin.vd.index_select(-2, links))
+    R = Rl @ Rf
+    p = pl + (Rl @ pf[..., None])[..., 0]
+    v = vec(apply_A_inv, Rf, pf, vl)
+    vd = vec(apply_A_inv, Rf, pf, vdl)
+    return FrameMotion(R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:]),
+                       v.expand(batch + v.shape[-2:]), vd.expand(batch + vd.shape[-2:]))
+
+
+def base_acceleration(model: Model, gravity) -> Tensor | None:
+    """Base CMTM acceleration ``[-g; 0]`` (ERRATA sec. 7.5) from gravity (*, 3), or None."""
+    if gravity is None:
+        return None
+    g = as_vector("gravity", gravity, model, 3)
+    return torch.cat((-g, torch.zeros_like(g)), dim=-1)
+
+
+__all__ = ["Kinematics", "FrameMotion", "forward_kinematics", "frame_motion",
+           "joint_transforms"]

@@ -1,0 +1,635 @@
+"""The kinematic tree as tensors, and its loaders (URDF, Pinocchio, programmatic builder).
+
+A :class:`Model` is a tree of *links*; link i is the child of moving joint i (model order),
+and its frame is the joint frame.  Its pose relative to its parent link is
+
+    A_i^{p(i)} = A(p_off,i, R_off,i) exp([(K_i q_i) .])
+
+(the fixed offset first, then the joint motion: ERRATA, "Joint-offset ordering"; this is
+Pinocchio's ``jointPlacement * jMi(q)``).  Fixed joints are merged into their moving ancestor
+at load time; the merged link names stay available as named frames.
+
+Joint types and their coordinates (q layout equals v layout, ``nq == nv``):
+
+=============  ====  =================================  ================================
+type           nv    q                                  v (= psi, the tangent velocity)
+=============  ====  =================================  ================================
+revolute       1     angle                              angle rate
+prismatic      1     displacement                       displacement rate
+spherical      3     rotation vector (angle-axis)       local angular velocity
+free           6     [position (3), rotation vector]    local twist [v; w] (Pinocchio)
+=============  ====  =================================  ================================
+
+Structure (parent indices, joint types, index tables) is plain integer data built once;
+parameters (offsets, inertias) are tensors that may require grad and may carry leading batch
+dimensions ``(*Bm, L, ...)`` (many robots).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+from torch import Tensor
+
+from .spatial import (
+    A_matrix,
+    inertia_matrix,
+    matrix_to_quat,
+    quat_to_rotvec,
+    rotvec_to_quat,
+    skew,
+)
+
+
+class JointType(IntEnum):
+    """Moving joint types (fixed joints are merged at load time)."""
+
+    REVOLUTE = 0
+    PRISMATIC = 1
+    SPHERICAL = 2
+    FREE = 3
+
+
+NV_OF = {JointType.REVOLUTE: 1, JointType.PRISMATIC: 1, JointType.SPHERICAL: 3, JointType.FREE: 6}
+_TYPE_NAMES = {
+    "revolute": JointType.REVOLUTE,
+    "continuous": JointType.REVOLUTE,
+    "prismatic": JointType.PRISMATIC,
+    "spherical": JointType.SPHERICAL,
+    "free": JointType.FREE,
+    "floating": JointType.FREE,
+}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A named frame rigidly attached to link ``link`` (-1: the world) at ``(R, p)``."""
+
+    name: str
+    link: int
+    R: Tensor
+    p: Tensor
+
+
+def rpy_to_matrix(rpy: Sequence[float]) -> Tensor:
+    """URDF roll-pitch-yaw to a float64 rotation matrix ``Rz(y) Ry(p) Rx(r)``."""
+    r, p, y = (float(x) for x in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), \
+        math.sin(y)
+    return torch.tensor(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ],
+        dtype=torch.float64,
+    )
+
+
+class Model:
+    """Kinematic tree with its parameters and precomputed index tables.
+
+    Build one with :meth:`from_urdf`, :meth:`from_pinocchio` or :class:`ModelBuilder`.
+
+    Attributes (L links = moving joints, nv DoFs):
+        joint_names, link_names: names in model order (tuple of str).
+        parents: parent link of each link, -1 for a root (tuple of int, ``parents[i] < i``).
+        joint_types: :class:`JointType` of each link's joint.
+        axis: (L, 3) unit axis of revolute/prismatic joints (zero for the others).
+        R_off (*Bm, L, 3, 3), p_off (*Bm, L, 3): fixed joint placements in the parent frame.
+        mass (*Bm, L), com (*Bm, L, 3), inertia (*Bm, L, 3, 3): link inertia, the inertia
+            tensor about the centre of mass in link axes.
+        frames: dict name -> :class:`Frame`.
+        q_lower, q_upper, v_limit, tau_limit: (nv,) limits (+-inf where unknown).
+        nq, nv: sizes of q and v (equal here).
+        v_start: first DoF index of each link; dof_link (nv,): link of each DoF.
+        K_dof (nv, 6): the column of K_i (eq. 35) of each DoF in its link frame.
+    """
+
+    def __init__(
+        self,
+        joint_names: Sequence[str],
+        link_names: Sequence[str],
+        parents: Sequence[int],
+        joint_types: Sequence[JointType],
+        axis: Tensor,
+        R_off: Tensor,
+        p_off: Tensor,
+        mass: Tensor,
+        com: Tensor,
+        inertia: Tensor,
+        frames: dict[str, Frame] | None = None,
+        q_lower: Tensor | None = None,
+        q_upper: Tensor | None = None,
+        v_limit: Tensor | None = None,
+        tau_limit: Tensor | None = None,
+        continuous: Sequence[bool] | None = None,
+        name: str = "robot",
+    ):
+        L = len(parents)
+        if L == 0:
+            raise ValueError("Model: a model needs at least one moving joint")
+        if not (len(joint_names) == len(link_names) == len(joint_types) == L):
+            raise ValueError("Model: joint_names, link_names, joint_types and parents differ "
+                             "in length")
+        for i, par in enumerate(parents):
+            if not -1 <= par < i:
+                raise ValueError(f"Model: parents[{i}] = {par}; each parent must come before "
+                                 "its child (-1 for a root)")
+        self.name = name
+        self.joint_names = tuple(joint_names)
+        self.link_names = tuple(link_names)
+        self.parents = tuple(int(x) for x in parents)
+        self.joint_types = tuple(JointType(t) for t in joint_types)
+        self.continuous = tuple(bool(c) for c in (continuous or [False] * L))
+        self.axis = axis
+        self.R_off, self.p_off = R_off, p_off
+        self.mass, self.com, self.inertia = mass, com, inertia
+        self.frames = dict(frames or {})
+        self.n_links = L
+        nvs = [NV_OF[t] for t in self.joint_types]
+        self.nv = self.nq = sum(nvs)
+        starts = [0]
+        for n in nvs[:-1]:
+            starts.append(starts[-1] + n)
+        self.v_start = tuple(starts)
+        self.link_nv = tuple(nvs)
+        dt, dev = axis.dtype, axis.device
+        inf = torch.full((self.nv,), math.inf, dtype=dt, device=dev)
+        self.q_lower = -inf if q_lower is None else q_lower
+        self.q_upper = inf if q_upper is None else q_upper
+        self.v_limit = inf if v_limit is None else v_limit
+        self.tau_limit = inf if tau_limit is None else tau_limit
+        self._build_tables()
+
+    # --- derived integer tables ---------------------------------------------------------
+
+    def _build_tables(self) -> None:
+        L, nv, dev, dt = self.n_links, self.nv, self.axis.device, self.axis.dtype
+        dof_link, K = [], torch.zeros(nv, 6, dtype=dt, device=dev)
+        for i, (t, s) in enumerate(zip(self.joint_types, self.v_start)):
+            dof_link += [i] * NV_OF[t]
+            if t == JointType.REVOLUTE:
+                K[s, 3:] = self.axis[i]
+            elif t == JointType.PRISMATIC:
+                K[s, :3] = self.axis[i]
+            elif t == JointType.SPHERICAL:
+                K[s:s + 3, 3:] = torch.eye(3, dtype=dt, device=dev)
+            else:
+                K[s:s + 6] = torch.eye(6, dtype=dt, device=dev)
+        self.dof_link = torch.tensor(dof_link, dtype=torch.long, device=dev)
+        self.K_dof = K
+        # K_full (L*6, nv): the block matrix diag(K_i), so v_rel = (K_full @ psi).view(L, 6)
+        K_full = torch.zeros(L, 6, nv, dtype=dt, device=dev)
+        K_full[self.dof_link, :, torch.arange(nv, device=dev)] = K
+        self.K_full = K_full.reshape(L * 6, nv)
+        # tree levels: depth of each link; level order = links sorted by (depth, index)
+        depth = []
+        for par in self.parents:
+            depth.append(0 if par < 0 else depth[par] + 1)
+        self.depth = tuple(depth)
+        order = sorted(range(L), key=lambda i: (depth[i], i))
+        pos = {link: k for k, link in enumerate(order)}
+        self.level_order = torch.tensor(order, dtype=torch.long, device=dev)
+        self.level_order_inv = torch.tensor([pos[i] for i in range(L)], dtype=torch.long,
+                                            device=dev)
+        self.level_order_is_identity = order == list(range(L))
+        n_levels = max(depth) + 1
+        self.levels: list[tuple[int, int]] = []
+        self.level_parent: list[Tensor | None] = []
+        start = 0
+        for d in range(n_levels):
+            links = [i for i in order if depth[i] == d]
+            end = start + len(links)
+            self.levels.append((start, end))
+            if d == 0:
+                self.level_parent.append(None)
+            else:
+                prev_start = self.levels[d - 1][0]
+                self.level_parent.append(torch.tensor(
+                    [pos[self.parents[i]] - prev_start for i in links], dtype=torch.long,
+                    device=dev))
+            start = end
+        # ancestor table: anc[j, k] = k in P^(j) = {j and its ancestors} (eq. 33)
+        anc = torch.zeros(L, L, dtype=torch.bool)
+        for j in range(L):
+            k = j
+            while k >= 0:
+                anc[j, k] = True
+                k = self.parents[k]
+        self.ancestors = anc.to(dev)
+        dl = self.dof_link
+        self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
+        self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
+        # joint-type groups for vectorised joint transforms
+        self.type_links: dict[JointType, Tensor] = {}
+        self.type_dofs: dict[JointType, Tensor] = {}
+        for t in JointType:
+            links = [i for i, tt in enumerate(self.joint_types) if tt == t]
+            if links:
+                self.type_links[t] = torch.tensor(links, dtype=torch.long, device=dev)
+                self.type_dofs[t] = torch.tensor(
+                    [[self.v_start[i] + k for k in range(NV_OF[t])] for i in links],
+                    dtype=torch.long, device=dev)
+        perm = torch.cat(list(self.type_links.values()))
+        self.type_order_inv = torch.empty_like(perm)
+        self.type_order_inv[perm] = torch.arange(L, device=dev)
+
+    # --- conveniences -------------------------------------------------------------------
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.axis.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.axis.device
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.levels)
+
+    @property
+    def has_free_root(self) -> bool:
+        return JointType.FREE in self.joint_types
+
+    def M(self) -> Tensor:
+        """Spatial inertia of every link (eq. 11), (*Bm, L, 6, 6), local frames."""
+        return inertia_matrix(self.mass, self.com, self.inertia)
+
+    def joint_index(self, name: str) -> int:
+        """Index (model order) of the moving joint ``name``."""
+        try:
+            return self.joint_names.index(name)
+        except ValueError:
+            raise KeyError(f"joint name {name!r} is not a moving joint of {self.name!r}; "
+                           f"known: {list(self.joint_names)}") from None
+
+    def link_index(self, name: str) -> int:
+        """Index of the link named ``name`` (a moving joint's child link or joint name)."""
+        if name in self.link_names:
+            return self.link_names.index(name)
+        return self.joint_index(name)
+
+    def joint_dofs(self, joint: int | str) -> range:
+        """Range of v (and q) indices of one joint."""
+        i = self.joint_index(joint) if isinstance(joint, str) else int(joint)
+        return range(self.v_start[i], self.v_start[i] + self.link_nv[i])
+
+    def parameters(self) -> dict[str, Tensor]:
+        """The differentiable parameters (offsets, inertias) by name."""
+        return {"R_off": self.R_off, "p_off": self.p_off, "mass": self.mass, "com": self.com,
+                "inertia": self.inertia}
+
+    def replace(self, **params: Tensor) -> Model:
+        """A copy with some parameters replaced (e.g. batched masses, tensors with grad)."""
+        unknown = set(params) - set(self.parameters())
+        if unknown:
+            raise KeyError(f"Model.replace: unknown parameters {sorted(unknown)}; "
+                           f"expected some of {sorted(self.parameters())}")
+        return self._remake(lambda name, t: params.get(name, t))
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> Model:
+        """A copy with every tensor moved to ``dtype`` (floating) and ``device``."""
+        if dtype is not None and not dtype.is_floating_point:
+            raise TypeError(f"Model.to: dtype must be a floating point type, got {dtype}")
+        return self._remake(lambda name, t: t.to(dtype=dtype, device=device))
+
+    def _remake(self, fn) -> Model:
+        frames = {n: Frame(f.name, f.link, fn("frame", f.R), fn("frame", f.p))
+                  for n, f in self.frames.items()}
+        return Model(
+            self.joint_names, self.link_names, self.parents, self.joint_types,
+            fn("axis", self.axis), fn("R_off", self.R_off), fn("p_off", self.p_off),
+            fn("mass", self.mass), fn("com", self.com), fn("inertia", self.inertia), frames,
+            fn("limit", self.q_lower), fn("limit", self.q_upper), fn("limit", self.v_limit),
+            fn("limit", self.tau_limit), self.continuous, self.name)
+
+    def __repr__(self) -> str:
+        types = ",".join(t.name[0] for t in self.joint_types)
+        return (f"Model({self.name!r}, links={self.n_links}, nv={self.nv}, "
+                f"levels={self.n_levels}, types=[{types}], dtype={self.dtype})")
+
+    # --- Pinocchio configuration interop ------------------------------------------------
+
+    def q_to_pinocchio(self, q: Tensor) -> Tensor:
+        """Our q (*, nq) to Pinocchio's configuration (*, pin_model.nq).
+
+        Spherical and free joints use quaternions ``(x, y, z, w)`` there; continuous joints
+        (Pinocchio's unbounded revolute) use ``(cos q, sin q)``.
+        """
+        parts = []
+        for i, t in enumerate(self.joint_types):
+            qi = q[..., self.v_start[i]:self.v_start[i] + self.link_nv[i]]
+            if t == JointType.SPHERICAL:
+                parts.append(rotvec_to_quat(qi))
+            elif t == JointType.FREE:
+                parts += [qi[..., :3], rotvec_to_quat(qi[..., 3:])]
+            elif self.continuous[i]:
+                parts += [torch.cos(qi), torch.sin(qi)]
+            else:
+                parts.append(qi)
+        return torch.cat(parts, dim=-1)
+
+    def q_from_pinocchio(self, q_pin: Tensor) -> Tensor:
+        """Pinocchio's configuration (*, pin_model.nq) to our q (*, nq)."""
+        parts, k = [], 0
+        for i, t in enumerate(self.joint_types):
+            if t == JointType.SPHERICAL:
+                parts.append(quat_to_rotvec(q_pin[..., k:k + 4]))
+                k += 4
+            elif t == JointType.FREE:
+                parts += [q_pin[..., k:k + 3], quat_to_rotvec(q_pin[..., k + 3:k + 7])]
+                k += 7
+            elif self.continuous[i]:
+                parts.append(torch.atan2(q_pin[..., k + 1:k + 2], q_pin[..., k:k + 1]))
+                k += 2
+            else:
+                parts.append(q_pin[..., k:k + 1])
+                k += 1
+        return torch.cat(parts, dim=-1)
+
+    # --- loaders ------------------------------------------------------------------------
+
+    @classmethod
+    def from_urdf(cls, source: str | os.PathLike, floating_base: bool = False) -> Model:
+        """Load a URDF file path or XML string (float64).
+
+        The file is read with a hardened XML parser and pytorch-kinematics' URDF object
+        model (:func:`torchcmtm.urdf.read_urdf`); offsets and inertias are the file's own
+        numbers in float64.  ``continuous`` joints are revolute; a joint without ``<axis>``
+        turns about +X.  Fixed joints are merged; each merged link stays a named frame.
+        With ``floating_base=True`` the root link gets a free joint named ``root_joint``.
+        """
+        from .urdf import read_urdf
+
+        tree = read_urdf(source)
+        b = ModelBuilder(name=tree.name)
+
+        def inertia_of(link_name):
+            lk = tree.links[link_name]
+            Rc = rpy_to_matrix(lk.com_rpy)
+            ixx, ixy, ixz, iyy, iyz, izz = lk.inertia
+            Ic = torch.tensor([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]],
+                              dtype=torch.float64)
+            return dict(mass=lk.mass, com=lk.com_xyz, inertia=Rc @ Ic @ Rc.T)
+
+        b.add_root(tree.root, floating=floating_base, **inertia_of(tree.root))
+        for j in tree.joints:
+            lim = {}
+            if j.type in ("revolute", "prismatic"):
+                lim = dict(lower=j.lower, upper=j.upper)
+            b.add_joint(j.name, j.parent, j.child, j.type, axis=j.axis, p=j.xyz,
+                        R=rpy_to_matrix(j.rpy), velocity_limit=j.velocity,
+                        effort_limit=j.effort, **lim, **inertia_of(j.child))
+        return b.build()
+
+    @classmethod
+    def from_pinocchio(cls, pin_model) -> Model:
+        """Convert a ``pinocchio.Model`` (float64).
+
+        Supported joints: revolute about X/Y/Z, unaligned and unbounded (continuous)
+        revolute, prismatic (aligned or unaligned), spherical (quaternion there, angle-axis
+        here) and free-flyer.  Joint names are ``pin_model.names[1:]``; link names are the
+        BODY frames attached to each joint where Pinocchio has them; every other BODY,
+        FIXED_JOINT and OP_FRAME frame becomes a named frame.
+        """
+        import numpy as np
+        import pinocchio as pin
+
+        names, parents, types, axes, Rs, ps, masses, coms, inertias, cont = ([] for _ in
+                                                                             range(10))
+        lower, upper, vlim, tlim = [], [], [], []
+        for i in range(1, pin_model.njoints):
+            jm = pin_model.joints[i]
+            short = jm.shortname()
+            axis = np.zeros(3)
+            is_cont = False
+            if short.startswith("JointModelRUB"):
+                t, is_cont = JointType.REVOLUTE, True
+                axis["XYZ".index(short[-1])] = 1.0
+            elif short in ("JointModelRX", "JointModelRY", "JointModelRZ"):
+                t = JointType.REVOLUTE
+                axis["XYZ".index(short[-1])] = 1.0
+            elif short == "JointModelRevoluteUnaligned":
+                t, axis = JointType.REVOLUTE, np.array(jm.extract().axis).ravel()
+            elif short == "JointModelRevoluteUnboundedUnaligned":
+                t, axis, is_cont = JointType.REVOLUTE, np.array(jm.extract().axis).ravel(), True
+            elif short in ("JointModelPX", "JointModelPY", "JointModelPZ"):
+                t = JointType.PRISMATIC
+                axis["XYZ".index(short[-1])] = 1.0
+            elif short == "JointModelPrismaticUnaligned":
+                t, axis = JointType.PRISMATIC, np.array(jm.extract().axis).ravel()
+            elif short == "JointModelSpherical":
+                t = JointType.SPHERICAL
+            elif short == "JointModelFreeFlyer":
+                t = JointType.FREE
+            else:
+                raise ValueError(f"from_pinocchio: joint {pin_model.names[i]!r} has type "
+                                 f"{short}, which is not supported (revolute, prismatic, "
+                                 "spherical, free-flyer)")
+            names.append(pin_model.names[i])
+            parents.append(pin_model.parents[i] - 1)
+            types.append(t)
+            axes.append(axis)
+            cont.append(is_cont)
+            M = pin_model.jointPlacements[i]
+            Rs.append(np.array(M.rotation))
+            ps.append(np.array(M.translation))
+            Y = pin_model.inertias[i]
+            masses.append(Y.mass)
+            coms.append(np.array(Y.lever))
+            inertias.append(np.array(Y.inertia))
+            iq, iv, nv = pin_model.idx_qs[i], pin_model.idx_vs[i], jm.nv
+            if t in (JointType.REVOLUTE, JointType.PRISMATIC) and not is_cont:
+                lower.append(pin_model.lowerPositionLimit[iq])
+                upper.append(pin_model.upperPositionLimit[iq])
+            else:
+                lower += [-math.inf] * nv
+                upper += [math.inf] * nv
+            vlim += list(pin_model.velocityLimit[iv:iv + nv])
+            tlim += list(pin_model.effortLimit[iv:iv + nv])
+        link_names = list(names)
+        frames = {}
+        for f in pin_model.frames:
+            if f.name == "universe" or f.parentJoint < 0:
+                continue
+            link = f.parentJoint - 1
+            placement = f.placement
+            is_body_of_joint = (
+                f.type == pin.FrameType.BODY and link >= 0
+                and np.allclose(placement.homogeneous, np.eye(4))
+                and link_names[link] == names[link]
+            )
+            if is_body_of_joint:
+                link_names[link] = f.name
+            if f.type in (pin.FrameType.BODY, pin.FrameType.FIXED_JOINT, pin.FrameType.OP_FRAME):
+                frames[f.name] = Frame(f.name, link,
+                                       torch.tensor(np.array(placement.rotation)),
+                                       torch.tensor(np.array(placement.translation)))
+
+        def t64(x):
+            return torch.tensor(np.array(x, dtype=np.float64))
+
+        def lim(x):
+            x = np.array(x, dtype=np.float64)
+            huge = np.abs(x) > 1e300  # Pinocchio's "no limit"
+            x[huge] = np.copysign(np.inf, x[huge])
+            return torch.tensor(x)
+
+        return cls(names, link_names, parents, types, t64(axes), t64(Rs), t64(ps),
+                   t64(masses), t64(coms), t64(inertias), frames, lim(lower), lim(upper),
+                   lim(vlim), lim(tlim), cont, name=pin_model.name or "robot")
+
+
+class ModelBuilder:
+    """Build a :class:`Model` joint by joint.
+
+    Example, a two-link planar arm::
+
+        b = ModelBuilder()
+        b.add_root("base")
+        b.add_joint("j1", "base", "l1", "revolute", axis=(0, 0, 1), mass=1.0,
+                    com=(0.5, 0, 0), inertia=torch.eye(3) * 1e-2)
+        b.add_joint("j2", "l1", "l2", "revolute", axis=(0, 0, 1), p=(1, 0, 0), mass=1.0)
+        b.add_frame("tip", "l2", p=(1, 0, 0))
+        model = b.build()
+
+    Joint types: ``revolute`` (or ``continuous``), ``prismatic``, ``spherical``, ``free``
+    and ``fixed`` (merged into the parent; its child link stays a named frame).  Offsets
+    ``p``, ``R`` place the joint frame in the parent link frame; inertias (``mass``, ``com``,
+    ``inertia`` about the centre of mass) are in the child link frame.
+    """
+
+    def __init__(self, name: str = "robot"):
+        self.name = name
+        self._placement: dict[str, tuple[int, Tensor, Tensor]] = {}  # link -> (link idx, R, p)
+        self._names, self._links, self._parents, self._types = [], [], [], []
+        self._axes, self._R, self._p, self._cont = [], [], [], []
+        self._M: list[Tensor] = []
+        self._frames: dict[str, Frame] = {}
+        self._lower, self._upper, self._vlim, self._tlim = [], [], [], []
+
+    @staticmethod
+    def _t(x, shape) -> Tensor:
+        t = torch.as_tensor(x, dtype=torch.float64).clone()
+        if t.shape != shape:
+            raise ValueError(f"expected shape {tuple(shape)}, got {tuple(t.shape)}")
+        return t
+
+    def add_root(self, link: str, floating: bool = False, mass: float = 0.0, com=(0, 0, 0),
+                 inertia=None) -> None:
+        """Declare the root link; ``floating=True`` gives it a free joint ``root_joint``."""
+        if self._placement:
+            raise ValueError("add_root: the root is already declared")
+        eye = torch.eye(3, dtype=torch.float64)
+        self._placement[link] = (-1, eye, torch.zeros(3, dtype=torch.float64))
+        self._frames[link] = Frame(link, -1, eye, torch.zeros(3, dtype=torch.float64))
+        if floating:
+            del self._placement[link]
+            del self._frames[link]
+            self._placement["__world__"] = (-1, eye, torch.zeros(3, dtype=torch.float64))
+            self.add_joint("root_joint", "__world__", link, "free", mass=mass, com=com,
+                           inertia=inertia)
+
+    def add_joint(self, name: str, parent: str, child: str, type: str, axis=(0, 0, 1),
+                  p=(0, 0, 0), R=None, mass: float = 0.0, com=(0, 0, 0), inertia=None,
+                  lower: float | None = None, upper: float | None = None,
+                  velocity_limit: float | None = None,
+                  effort_limit: float | None = None) -> None:
+        """Add a joint from link ``parent`` to a new link ``child``; see the class doc."""
+        if not self._placement:
+            self.add_root(parent)
+        if parent not in self._placement:
+            raise KeyError(f"add_joint {name!r}: parent link {parent!r} does not exist; known "
+                           f"links: {sorted(self._placement)}")
+        if child in self._placement:
+            raise ValueError(f"add_joint {name!r}: link {child!r} already exists")
+        if name in self._names:
+            raise ValueError(f"add_joint: joint name {name!r} is used twice")
+        if type not in _TYPE_NAMES and type != "fixed":
+            raise ValueError(f"add_joint {name!r}: unsupported joint type {type!r}; expected "
+                             f"one of {sorted(_TYPE_NAMES) + ['fixed']}")
+        R = torch.eye(3, dtype=torch.float64) if R is None else self._t(R, (3, 3))
+        p = self._t(p, (3,))
+        anc, Ra, pa = self._placement[parent]
+        R_tot, p_tot = Ra @ R, pa + Ra @ p
+        I_c = torch.zeros(3, 3, dtype=torch.float64) if inertia is None else \
+            self._t(inertia, (3, 3))
+        M = inertia_matrix(torch.tensor(float(mass), dtype=torch.float64), self._t(com, (3,)),
+                           I_c)
+        if float(mass) < 0:
+            raise ValueError(f"link {child!r}: negative mass {mass}")
+        if type == "fixed":
+            self._placement[child] = (anc, R_tot, p_tot)
+            self._frames[child] = Frame(child, anc, R_tot, p_tot)
+            if anc >= 0:
+                Ainv = torch.linalg.inv(A_matrix(R_tot, p_tot))
+                self._M[anc] = self._M[anc] + Ainv.T @ M @ Ainv
+            return
+        jt = _TYPE_NAMES[type]
+        if jt == JointType.FREE and anc >= 0:
+            raise ValueError(f"add_joint {name!r}: a free joint must be the root joint")
+        ax = torch.zeros(3, dtype=torch.float64)
+        if jt in (JointType.REVOLUTE, JointType.PRISMATIC):
+            ax = self._t(axis, (3,))
+            n = torch.linalg.norm(ax)
+            if not torch.isfinite(n) or n < 1e-12:
+                raise ValueError(f"add_joint {name!r}: axis must be a non-zero finite vector, "
+                                 f"got {ax.tolist()}")
+            ax = ax / n
+        idx = len(self._names)
+        self._names.append(name)
+        self._links.append(child)
+        self._parents.append(anc)
+        self._types.append(jt)
+        self._axes.append(ax)
+        self._R.append(R_tot)
+        self._p.append(p_tot)
+        self._cont.append(type == "continuous")
+        self._M.append(M)
+        nv = NV_OF[jt]
+        bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC)
+        self._lower += [lower if (bounded and lower is not None) else -math.inf] * nv
+        self._upper += [upper if (bounded and upper is not None) else math.inf] * nv
+        self._vlim += [velocity_limit if velocity_limit else math.inf] * nv
+        self._tlim += [effort_limit if effort_limit else math.inf] * nv
+        eye = torch.eye(3, dtype=torch.float64)
+        self._placement[child] = (idx, eye, torch.zeros(3, dtype=torch.float64))
+
+    def add_frame(self, name: str, link: str, p=(0, 0, 0), R=None) -> None:
+        """Add a named frame on ``link`` (or on a merged fixed link) at ``(R, p)``."""
+        if link not in self._placement:
+            raise KeyError(f"add_frame {name!r}: link {link!r} does not exist")
+        if name in self._frames:
+            raise ValueError(f"add_frame: frame name {name!r} is used twice")
+        anc, Ra, pa = self._placement[link]
+        R = torch.eye(3, dtype=torch.float64) if R is None else self._t(R, (3, 3))
+        self._frames[name] = Frame(name, anc, Ra @ R, pa + Ra @ self._t(p, (3,)))
+
+    def build(self) -> Model:
+        """The :class:`Model` (float64)."""
+        if not self._names:
+            raise ValueError("ModelBuilder.build: the tree has no moving joint")
+        M = torch.stack(self._M)
+        mass = M[:, 0, 0].clone()
+        safe = torch.where(mass > 0, mass, torch.ones_like(mass))
+        mc = torch.stack((M[:, 4, 2], M[:, 2, 3], M[:, 3, 1]), dim=-1)  # m [c x] entries
+        com = torch.where((mass > 0)[:, None], mc / safe[:, None], torch.zeros_like(mc))
+        C = skew(com)
+        inertia = M[:, 3:, 3:] - mass[:, None, None] * (C @ C.mT)
+        inertia = 0.5 * (inertia + inertia.mT)
+        t = torch.tensor
+        return Model(self._names, self._links, self._parents, self._types,
+                     torch.stack(self._axes), torch.stack(self._R), torch.stack(self._p),
+                     mass, com, inertia, self._frames, t(self._lower, dtype=torch.float64),
+                     t(self._upper, dtype=torch.float64), t(self._vlim, dtype=torch.float64),
+                     t(self._tlim, dtype=torch.float64), self._cont, name=self.name)
+
+
+__all__ = ["Model", "ModelBuilder", "JointType", "Frame", "rpy_to_matrix", "matrix_to_quat"]

@@ -1,0 +1,328 @@
+"""Spatial algebra of Sec. III.A: skew, A(p, R), [v.], [f.], M, and SO(3) maps.
+
+Conventions (shared by the whole library):
+
+* spatial vectors are ``[linear; angular]`` and expressed in a local frame: a twist is
+  ``v = [v; w]`` (eq. 7), a wrench is ``f = [f; n]`` (eq. 12, with the ERRATA's R^T);
+* a pose is stored as ``(R, p)``: ``R (*, 3, 3)`` and ``p (*, 3)`` of a frame in its parent
+  frame; the 6x6 matrix of eq. 6 is only built where a caller needs it (:func:`A_matrix`);
+* every function broadcasts over leading batch dimensions ``*``.
+
+Notation table (code name -> symbol -> equation):
+
+==================  =====================  ========
+``skew(x)``         [x x]                  (3)
+``A_matrix``        A(p, R)                (6)
+``motion_cross``    [v .]                  (8)
+``force_cross``     [f .]                  (16)
+``inertia_matrix``  M                      (11)
+``D_matrix``        D = -([Mv .] + [v .]^T M)   (15, corrected in ERRATA)
+``so3_exp``         exp([q x])             Rodrigues
+``so3_right_jacobian``  J_r(q)             ERRATA sec. 6
+==================  =====================  ========
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+# Coefficient series of the SO(3) maps are used for theta^2 below this value; above it the
+# closed forms have no harmful cancellation.  14 terms make the series exact in float64 there.
+_SERIES_THRESHOLD = 2.0
+_SERIES_TERMS = 14
+
+
+def skew(x: Tensor) -> Tensor:
+    """Skew-symmetric matrix ``[x x]`` of eq. (3): ``skew(x) @ y == cross(x, y)``.
+
+    x: (*, 3) -> (*, 3, 3).
+    """
+    x1, x2, x3 = x.unbind(-1)
+    zero = torch.zeros_like(x1)
+    return torch.stack(
+        (zero, -x3, x2, x3, zero, -x1, -x2, x1, zero), dim=-1
+    ).reshape(x.shape + (3,))
+
+
+def A_matrix(R: Tensor, p: Tensor) -> Tensor:
+    """6x6 transformation matrix ``A(p, R) = [[R, [p x] R], [O, R]]`` of eq. (6).
+
+    R: (*, 3, 3), p: (*, 3) -> (*, 6, 6).  ``A @ v`` maps a twist from the child frame to the
+    parent frame; ``A^{-T} @ f`` does the same for a wrench.
+    """
+    R, p = torch.broadcast_tensors(R, p[..., None].expand(p.shape + (3,)))
+    p = p[..., 0]
+    top = torch.cat((R, skew(p) @ R), dim=-1)
+    bottom = torch.cat((torch.zeros_like(R), R), dim=-1)
+    return torch.cat((top, bottom), dim=-2)
+
+
+def motion_cross(v: Tensor) -> Tensor:
+    """Motion cross operator ``[v .] = [[[w x], [v x]], [O, [w x]]]`` of eq. (8).
+
+    v: (*, 6) -> (*, 6, 6); ``motion_cross(v1) @ v2`` is the product v1 . v2 (Lie bracket).
+    """
+    lin, ang = skew(v[..., :3]), skew(v[..., 3:])
+    top = torch.cat((ang, lin), dim=-1)
+    bottom = torch.cat((torch.zeros_like(ang), ang), dim=-1)
+    return torch.cat((top, bottom), dim=-2)
+
+
+def force_cross(f: Tensor) -> Tensor:
+    """Force operator ``[f .] = [[O, [f x]], [[f x], [n x]]]`` of eq. (16).
+
+    f: (*, 6) -> (*, 6, 6).  It satisfies ``[v .]^T f = +[f .] v`` (the identity of eq. 16 as
+    corrected in ERRATA sec. 1).
+    """
+    lin, ang = skew(f[..., :3]), skew(f[..., 3:])
+    top = torch.cat((torch.zeros_like(lin), lin), dim=-1)
+    bottom = torch.cat((lin, ang), dim=-1)
+    return torch.cat((top, bottom), dim=-2)
+
+
+def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
+    """Spatial inertia ``M`` of eq. (11) about the frame origin, in the local frame.
+
+    mass: (*,), com: (*, 3) centre of mass, inertia_com: (*, 3, 3) inertia tensor about the
+    centre of mass (axes of the local frame) -> (*, 6, 6).  Equals
+    ``pinocchio.Inertia(m, c, I_c).matrix()``.
+    """
+    m = mass[..., None, None]
+    C = skew(com)
+    eye = torch.eye(3, dtype=C.dtype, device=C.device)
+    top = torch.cat((m * eye.expand_as(C), m * C.transpose(-1, -2)), dim=-1)
+    bottom = torch.cat((m * C, inertia_com + m * (C @ C.transpose(-1, -2))), dim=-1)
+    return torch.cat((top, bottom), dim=-2)
+
+
+def D_matrix(M: Tensor, v: Tensor) -> Tensor:
+    """``D = -([(M v) .] + [v .]^T M)`` (eq. 15 as corrected in ERRATA sec. 1).
+
+    With it the variation of the rigid-body equation (13) is ``df = M dvd + D dv`` (eq. 14,
+    corrected).  ``[(M v) .]`` is the *force* operator of eq. (16).  M: (*, 6, 6), v: (*, 6)
+    -> (*, 6, 6).
+    """
+    Mv = (M @ v[..., None])[..., 0]
+    return -(force_cross(Mv) + motion_cross(v).transpose(-1, -2) @ M)
+
+
+# --- transforms applied without forming A --------------------------------------------------
+
+
+def apply_A(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
+    """``A(p, R) @ Y`` for Y (*, 6, n): ``[R y + p x (R w); R w]``."""
+    lin = R @ Y[..., :3, :]
+    ang = R @ Y[..., 3:, :]
+    return torch.cat((lin + torch.linalg.cross(p[..., None, :], ang.mT).mT, ang), dim=-2)
+
+
+def apply_A_inv(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
+    """``A(p, R)^{-1} @ Y`` for Y (*, 6, n): ``[R^T (y - p x w); R^T w]``."""
+    Rt = R.mT
+    lin = Y[..., :3, :] - torch.linalg.cross(p[..., None, :], Y[..., 3:, :].mT).mT
+    return torch.cat((Rt @ lin, Rt @ Y[..., 3:, :]), dim=-2)
+
+
+def apply_A_invT(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
+    """``A(p, R)^{-T} @ F`` for wrenches F (*, 6, n): ``[R f; p x (R f) + R n]``.
+
+    Maps a wrench from the child frame to the parent frame (eq. 38).
+    """
+    lin = R @ F[..., :3, :]
+    ang = R @ F[..., 3:, :]
+    return torch.cat((lin, ang + torch.linalg.cross(p[..., None, :], lin.mT).mT), dim=-2)
+
+
+def apply_A_T(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
+    """``A(p, R)^T @ F`` for wrenches F (*, 6, n): ``[R^T f; R^T (n - p x f)]``."""
+    Rt = R.mT
+    ang = F[..., 3:, :] - torch.linalg.cross(p[..., None, :], F[..., :3, :].mT).mT
+    return torch.cat((Rt @ F[..., :3, :], Rt @ ang), dim=-2)
+
+
+def vec(fn, R: Tensor, p: Tensor, y: Tensor) -> Tensor:
+    """Apply one of the ``apply_*`` maps to vectors y (*, 6) instead of matrices."""
+    return fn(R, p, y[..., None])[..., 0]
+
+
+# --- SO(3) exponential and right Jacobian with small-angle series ---------------------------
+
+
+def _series(s: Tensor, first: int, deriv: int) -> Tensor:
+    """``d^deriv/ds^deriv  sum_k (-1)^k s^k / (2k + first)!`` by Horner's rule."""
+    coeffs = []
+    for k in range(deriv, _SERIES_TERMS):
+        c = (-1) ** k / math.factorial(2 * k + first)
+        c *= math.prod(range(k - deriv + 1, k + 1))
+        coeffs.append(c)
+    out = torch.full_like(s, coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        out = out * s + c
+    return out
+
+
+def so3_coefficients(s: Tensor, deriv: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    """Coefficients of the SO(3) maps as functions of ``s = theta^2`` and their s-derivatives.
+
+    Returns ``(alpha, a, b)`` (or their ``deriv``-th derivatives w.r.t. s, deriv in 0..2) with
+    ``alpha = sin(t)/t``, ``a = (1 - cos t)/t^2``, ``b = (t - sin t)/t^3``, ``t = sqrt(s)``.
+    Small ``s`` uses the Taylor series; the discarded branch only ever sees a safe input, so
+    no NaN reaches values or gradients (also at exactly ``s = 0``).
+    """
+    small = s < _SERIES_THRESHOLD
+    s_small = torch.where(small, s, torch.zeros_like(s))
+    s_big = torch.where(small, torch.full_like(s, _SERIES_THRESHOLD), s)
+    t = torch.sqrt(s_big)
+    sn, cs = torch.sin(t), torch.cos(t)
+    # derivatives with respect to t of each function, then chained to s
+    f = (sn / t, (1 - cs) / t**2, (t - sn) / t**3)
+    if deriv >= 1:
+        f_t = (
+            cs / t - sn / t**2,
+            sn / t**2 - 2 * (1 - cs) / t**3,
+            (1 - cs) / t**3 - 3 * (t - sn) / t**4,
+        )
+    if deriv == 2:
+        f_tt = (
+            -sn / t - 2 * cs / t**2 + 2 * sn / t**3,
+            cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4,
+            sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5,
+        )
+    out = []
+    for i, first in enumerate((1, 2, 3)):
+        if deriv == 0:
+            big = f[i]
+        elif deriv == 1:
+            big = f_t[i] / (2 * t)
+        else:
+            big = (t * f_tt[i] - f_t[i]) / (4 * t**3)
+        out.append(torch.where(small, _series(s_small, first, deriv), big))
+    return out[0], out[1], out[2]
+
+
+def so3_exp(q: Tensor) -> Tensor:
+    """Rotation matrix ``exp([q x]) = E + alpha [q x] + a [q x]^2`` of a rotation vector.
+
+    q: (*, 3) angle-axis vector -> (*, 3, 3).  Exact and differentiable at q = 0.
+    """
+    alpha, a, _ = so3_coefficients((q * q).sum(-1))
+    Q = skew(q)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    return eye + alpha[..., None, None] * Q + a[..., None, None] * (Q @ Q)
+
+
+def so3_right_jacobian(q: Tensor) -> Tensor:
+    """Right Jacobian ``J_r(q) = E - a [q x] + b [q x]^2`` (ERRATA sec. 6).
+
+    ``exp([(q + dq) x]) = exp([q x]) exp([(J_r dq) x]) + O(dq^2)``, so the body angular
+    velocity of R(t) = exp([q(t) x]) is ``psi = J_r(q) qdot``.  q: (*, 3) -> (*, 3, 3).
+    """
+    return so3_right_jacobian_jet(q, None, None)[0]
+
+
+def so3_right_jacobian_jet(
+    q: Tensor, qd: Tensor | None, qdd: Tensor | None
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """``(J_r, dJ_r/dt, d^2J_r/dt^2)`` along q(t) with q(0)=q, q'(0)=qd, q''(0)=qdd.
+
+    Equals ``jacfwd`` twice in t of ``so3_right_jacobian(q + qd t + qdd t^2 / 2)`` at t = 0
+    (ERRATA sec. 6: J_r-dot and J_r-double-dot of the jet map).  q, qd, qdd: (*, 3);
+    pass ``qd=None`` for J_r alone.  Returns (*, 3, 3) tensors (None where not requested).
+    """
+    s = (q * q).sum(-1)
+    _, a, b = (c[..., None, None] for c in so3_coefficients(s))
+    Q = skew(q)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    QQ = Q @ Q
+    J = eye - a * Q + b * QQ
+    if qd is None:
+        return J, None, None
+    _, a1, b1 = (c[..., None, None] for c in so3_coefficients(s, 1))
+    _, a2, b2 = (c[..., None, None] for c in so3_coefficients(s, 2))
+    sd = (2 * (q * qd).sum(-1))[..., None, None]
+    sdd = (2 * ((qd * qd).sum(-1) + (q * qdd).sum(-1)))[..., None, None]
+    ad, bd = a1 * sd, b1 * sd
+    add, bdd = a2 * sd**2 + a1 * sdd, b2 * sd**2 + b1 * sdd
+    Qd, Qdd = skew(qd), skew(qdd)
+    QdQ = Qd @ Q + Q @ Qd
+    Jd = -ad * Q - a * Qd + bd * QQ + b * QdQ
+    Jdd = (
+        -add * Q - 2 * ad * Qd - a * Qdd
+        + bdd * QQ + 2 * bd * QdQ + b * (Qdd @ Q + 2 * (Qd @ Qd) + Q @ Qdd)
+    )
+    return J, Jd, Jdd
+
+
+def so3_log(R: Tensor) -> Tensor:
+    """Rotation vector q with ``so3_exp(q) == R``, |q| in [0, pi]. R: (*, 3, 3) -> (*, 3).
+
+    Goes through the unit quaternion, which is accurate at every angle including near pi.
+    """
+    return quat_to_rotvec(matrix_to_quat(R))
+
+
+def matrix_to_quat(R: Tensor) -> Tensor:
+    """Unit quaternion ``(x, y, z, w)`` (Pinocchio's coefficient order) of a rotation matrix.
+
+    R: (*, 3, 3) -> (*, 4) with w >= 0.  Shepperd's method: the largest of the four
+    candidates is used, so it is accurate for every rotation.
+    """
+    m = R
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cands = torch.stack(
+        (
+            torch.stack((1 + 2 * m[..., 0, 0] - tr, m[..., 0, 1] + m[..., 1, 0],
+                         m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]), -1),
+            torch.stack((m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - tr,
+                         m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]), -1),
+            torch.stack((m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1],
+                         1 + 2 * m[..., 2, 2] - tr, m[..., 1, 0] - m[..., 0, 1]), -1),
+            torch.stack((m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                         m[..., 1, 0] - m[..., 0, 1], 1 + tr), -1),
+        ),
+        dim=-2,
+    )
+    diag = torch.stack((cands[..., 0, 0], cands[..., 1, 1], cands[..., 2, 2], cands[..., 3, 3]), -1)
+    best = diag.argmax(-1)
+    quat = torch.gather(cands, -2, best[..., None, None].expand(best.shape + (1, 4)))[..., 0, :]
+    quat = quat / torch.linalg.norm(quat, dim=-1, keepdim=True)
+    return torch.where(quat[..., 3:] < 0, -quat, quat)
+
+
+def quat_to_rotvec(quat: Tensor) -> Tensor:
+    """Rotation vector of a unit quaternion ``(x, y, z, w)``. (*, 4) -> (*, 3), |q| <= pi."""
+    quat = torch.where(quat[..., 3:] < 0, -quat, quat)
+    xyz, w = quat[..., :3], quat[..., 3]
+    s = torch.linalg.norm(xyz, dim=-1)
+    angle = 2 * torch.atan2(s, w)
+    small = s < 1e-8
+    s_safe = torch.where(small, torch.ones_like(s), s)
+    # angle / s -> 2 / w (1 + s^2 / (3 w^2)) as s -> 0
+    scale = torch.where(small, 2 / w * (1 + s**2 / (3 * w**2)), angle / s_safe)
+    return xyz * scale[..., None]
+
+
+def rotvec_to_quat(q: Tensor) -> Tensor:
+    """Unit quaternion ``(x, y, z, w)`` of a rotation vector. (*, 3) -> (*, 4)."""
+    # with u = |q| / 2: sin(u) / |q| = alpha(u^2) / 2 and cos(u) = 1 - u^2 a(u^2)
+    u2 = (q * q).sum(-1) / 4
+    alpha, a, _ = so3_coefficients(u2)
+    return torch.cat((q * (alpha / 2)[..., None], (1 - u2 * a)[..., None]), dim=-1)
+
+
+def cross_motion(a: Tensor, b: Tensor) -> Tensor:
+    """``[a .] b`` for twists a, b (*, 6) without forming the 6x6 matrix (eq. 8)."""
+    wa = a[..., 3:]
+    lin = torch.linalg.cross(wa, b[..., :3]) + torch.linalg.cross(a[..., :3], b[..., 3:])
+    return torch.cat((lin, torch.linalg.cross(wa, b[..., 3:])), dim=-1)
+
+
+def cross_motion_T(v: Tensor, f: Tensor) -> Tensor:
+    """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16)."""
+    w = v[..., 3:]
+    lin = -torch.linalg.cross(w, f[..., :3])
+    ang = -torch.linalg.cross(v[..., :3], f[..., :3]) - torch.linalg.cross(w, f[..., 3:])
+    return torch.cat((lin, ang), dim=-1)

@@ -1,0 +1,285 @@
+"""Safe URDF reading into plain, validated Python data.
+
+:func:`read_urdf` parses a URDF with a hardened :mod:`lxml` parser (no entity expansion, no DTD
+or network access), reads it with pytorch-kinematics' URDF object model and validates the
+result. Every number is a Python ``float`` (float64) taken straight from the file text. Any
+problem with the URDF's content raises :class:`URDFError`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from lxml import etree
+from pytorch_kinematics.urdf_parser_py.urdf import URDF
+from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
+
+__all__ = ["URDFError", "URDFJoint", "URDFLink", "URDFTree", "read_urdf", "SUPPORTED_JOINT_TYPES"]
+
+SUPPORTED_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
+_INERTIA_KEYS = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+class URDFError(ValueError):
+    """Raised for any problem with the content of a URDF document."""
+
+
+@dataclass(frozen=True)
+class URDFJoint:
+    """One joint: its type, the links it connects, its placement, unit axis and limits."""
+
+    name: str
+    type: str
+    parent: str
+    child: str
+    xyz: tuple[float, float, float]
+    rpy: tuple[float, float, float]
+    axis: tuple[float, float, float]
+    lower: float | None
+    upper: float | None
+    velocity: float | None
+    effort: float | None
+
+
+@dataclass(frozen=True)
+class URDFLink:
+    """One link's inertial data; ``inertia`` is (ixx, ixy, ixz, iyy, iyz, izz) about the COM."""
+
+    name: str
+    mass: float
+    com_xyz: tuple[float, float, float]
+    com_rpy: tuple[float, float, float]
+    inertia: tuple[float, float, float, float, float, float]
+    has_inertial: bool
+
+
+@dataclass(frozen=True)
+class URDFTree:
+    """A validated kinematic tree.
+
+    ``joints`` is in depth-first pre-order from ``root``; the child joints of a link are visited
+    in ascending (byte-wise) order of joint name, which is the order of Pinocchio's
+    ``buildModelFromUrdf`` (urdfdom keeps joints in a name-sorted map).
+    """
+
+    name: str
+    root: str
+    links: dict[str, URDFLink]
+    joints: tuple[URDFJoint, ...]
+
+
+def read_urdf(source: str | os.PathLike) -> URDFTree:
+    """Read and validate a URDF given as a file path or as an XML string.
+
+    ``source`` is treated as XML when, after stripping leading whitespace, it starts with
+    ``'<'``; otherwise it is a path (a missing file raises :class:`FileNotFoundError`).
+    Links without ``<inertial>`` are massless; one :class:`UserWarning` names them all.
+    """
+    robot = _build_robot(_parse_xml(_read_bytes(source)))
+    links = [_link(link) for link in robot.links]
+    joints = [_joint(joint) for joint in robot.joints]
+    root, ordered = _check_tree(links, joints)
+    massless = [link.name for link in links if not link.has_inertial]
+    if massless:
+        warnings.warn(
+            f"URDF links without <inertial> are treated as massless: {', '.join(massless)}",
+            UserWarning,
+            stacklevel=2,
+        )
+    return URDFTree(robot.name or "", root, {link.name: link for link in links}, ordered)
+
+
+def _read_bytes(source: str | os.PathLike) -> bytes:
+    """Return the document bytes of an XML string or of the file at a path."""
+    if isinstance(source, str) and source.lstrip().startswith("<"):
+        return source.encode("utf-8")
+    with open(os.fspath(source), "rb") as f:
+        return f.read()
+
+
+def _parse_xml(data: bytes) -> etree._Element:
+    """Parse without expanding entities or loading anything; reject entity declarations."""
+    parser = etree.XMLParser(
+        resolve_entities=False,
+        no_network=True,
+        load_dtd=False,
+        dtd_validation=False,
+        huge_tree=False,
+        remove_comments=True,
+    )
+    try:
+        root = etree.fromstring(data, parser)
+    except etree.XMLSyntaxError as e:
+        raise URDFError(f"URDF XML is malformed: {e}") from None
+    dtd = root.getroottree().docinfo.internalDTD
+    if dtd is not None and dtd.entities():
+        raise URDFError("URDF DOCTYPE declares XML entities, which are not allowed")
+    if next(root.iter(etree.Entity), None) is not None:
+        raise URDFError("URDF contains XML entity references, which are not allowed")
+    if root.tag != "robot":
+        raise URDFError(f"URDF root element must be <robot>, found <{root.tag}>")
+    for joint in root.iterfind("joint"):
+        for end in ("parent", "child"):
+            element = joint.find(end)
+            # pytorch-kinematics would read a missing link attribute as the string 'None'.
+            if element is not None and element.get("link") is None:
+                raise URDFError(f"joint {joint.get('name')!r}: <{end}> has no 'link' attribute")
+    return root
+
+
+def _build_robot(root: etree._Element) -> Any:
+    """Read the parsed document with pytorch-kinematics' URDF object model."""
+    try:
+        return URDF.from_xml(root, Path(URDF.XML_REFL.tag, tree=etree.ElementTree(root)))
+    except Exception as e:  # its reflection layer raises bare Exception/AssertionError subclasses
+        raise URDFError(f"invalid URDF: {e}") from e
+
+
+def _floats(values: Any, what: str) -> tuple[float, ...]:
+    """Convert to a tuple of finite floats, or raise naming ``what``."""
+    out = tuple(float(v) for v in values)
+    if not all(math.isfinite(v) for v in out):
+        raise URDFError(f"{what}: expected finite numbers, found {list(out)}")
+    return out
+
+
+def _pose(origin: Any, what: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Return the (xyz, rpy) of an ``<origin>`` element (zeros when absent)."""
+    if origin is None:
+        return _ZERO3, _ZERO3
+    return _floats(origin.xyz, f"{what} <origin xyz>"), _floats(origin.rpy, f"{what} <origin rpy>")
+
+
+def _link(link: Any) -> URDFLink:
+    """Convert and validate one pytorch-kinematics link."""
+    where = f"link {link.name!r}"
+    inertial = link.inertial
+    if inertial is None:
+        return URDFLink(link.name, 0.0, _ZERO3, _ZERO3, (0.0,) * 6, False)
+    if inertial.inertia is None:
+        raise URDFError(f"{where}: <inertial> has no <inertia> element")
+    com_xyz, com_rpy = _pose(inertial.origin, f"{where} <inertial>")
+    (mass,) = _floats([inertial.mass], f"{where} <mass value>")
+    if mass < 0.0:
+        raise URDFError(f"{where}: mass must be >= 0, found {mass}")
+    inertia = _floats([getattr(inertial.inertia, k) for k in _INERTIA_KEYS], f"{where} <inertia>")
+    _check_inertia(where, inertia)
+    return URDFLink(link.name, mass, com_xyz, com_rpy, inertia, True)
+
+
+def _check_inertia(where: str, inertia: tuple[float, ...]) -> None:
+    """Require a positive semi-definite inertia whose principal moments obey the triangle law."""
+    ixx, ixy, ixz, iyy, iyz, izz = inertia
+    moments = np.linalg.eigvalsh(np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]]))
+    scale = float(np.abs(moments).max())
+    if moments[0] < -1e-12 * scale:
+        raise URDFError(
+            f"{where}: inertia matrix must be positive semi-definite, "
+            f"found principal moments {moments.tolist()}"
+        )
+    if moments[2] > moments[0] + moments[1] + 1e-9 * scale:
+        raise URDFError(
+            f"{where}: principal moments of inertia {moments.tolist()} violate the triangle "
+            "inequality (each must be <= the sum of the other two)"
+        )
+
+
+def _joint(joint: Any) -> URDFJoint:
+    """Convert and validate one pytorch-kinematics joint."""
+    where = f"joint {joint.name!r}"
+    if joint.type == "floating":
+        raise URDFError(
+            f"{where}: a 'floating' joint below the root is not supported; request a "
+            "free-floating base with floating_base=True on the root instead"
+        )
+    if joint.type not in SUPPORTED_JOINT_TYPES:
+        raise URDFError(
+            f"{where}: unsupported joint type {joint.type!r}, expected one of "
+            f"{', '.join(SUPPORTED_JOINT_TYPES)}"
+        )
+    moving = joint.type != "fixed"
+    if moving and joint.mimic is not None:
+        raise URDFError(
+            f"{where}: mimic joints are not supported (it mimics {joint.mimic.joint!r})"
+        )
+    xyz, rpy = _pose(joint.origin, where)
+    axis = _floats(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), f"{where} <axis>")
+    norm = math.hypot(*axis)
+    if norm == 0.0 and moving:
+        raise URDFError(f"{where}: axis must be non-zero, found {list(axis)}")
+    axis = tuple(a / norm for a in axis) if norm > 0.0 else (1.0, 0.0, 0.0)
+    lower = upper = velocity = effort = None
+    if joint.limit is not None:
+        lim = joint.limit
+        lower, upper, velocity, effort = _floats(
+            [lim.lower, lim.upper, lim.velocity, lim.effort], f"{where} <limit>"
+        )
+        if joint.type in ("revolute", "prismatic") and lower > upper:
+            raise URDFError(f"{where}: limit lower={lower} is greater than upper={upper}")
+    return URDFJoint(
+        joint.name,
+        joint.type,
+        joint.parent,
+        joint.child,
+        xyz,
+        rpy,
+        axis,
+        lower,
+        upper,
+        velocity,
+        effort,
+    )
+
+
+def _duplicates(names: list[str]) -> list[str]:
+    """Names occurring more than once, in first-seen order."""
+    return [name for name, count in Counter(names).items() if count > 1]
+
+
+def _check_tree(
+    links: list[URDFLink], joints: list[URDFJoint]
+) -> tuple[str, tuple[URDFJoint, ...]]:
+    """Check that links and joints form one tree; return its root and the joints in pre-order."""
+    if not links:
+        raise URDFError("URDF has no links")
+    for kind, names in (("link", [lk.name for lk in links]), ("joint", [j.name for j in joints])):
+        if _duplicates(names):
+            raise URDFError(f"duplicate {kind} names: {', '.join(_duplicates(names))}")
+    link_names = {link.name for link in links}
+    parent_joint: dict[str, str] = {}
+    for joint in joints:
+        for end, link in (("parent", joint.parent), ("child", joint.child)):
+            if link not in link_names:
+                raise URDFError(f"joint {joint.name!r}: {end} link {link!r} does not exist")
+        if joint.child in parent_joint:
+            raise URDFError(
+                f"link {joint.child!r} is the child of two joints: "
+                f"{parent_joint[joint.child]!r} and {joint.name!r}"
+            )
+        parent_joint[joint.child] = joint.name
+    roots = [link.name for link in links if link.name not in parent_joint]
+    if not roots:
+        raise URDFError("URDF has no root link: every link is a joint's child (a cycle)")
+    if len(roots) > 1:
+        raise URDFError(f"URDF has several root links: {', '.join(roots)}")
+    children: dict[str, list[URDFJoint]] = {}
+    for joint in sorted(joints, key=lambda j: j.name):
+        children.setdefault(joint.parent, []).append(joint)
+    ordered: list[URDFJoint] = []
+    stack = children.get(roots[0], [])[::-1]
+    while stack:
+        joint = stack.pop()
+        ordered.append(joint)
+        stack.extend(children.get(joint.child, [])[::-1])
+    if len(ordered) < len(joints):
+        reached = {joint.name for joint in ordered}
+        loop = [joint.name for joint in joints if joint.name not in reached]
+        raise URDFError(f"URDF has a kinematic cycle through joints: {', '.join(loop)}")
+    return roots[0], tuple(ordered)
