@@ -357,7 +357,8 @@ class Model:
     # --- loaders ------------------------------------------------------------------------
 
     @classmethod
-    def from_urdf(cls, source: str | os.PathLike, floating_base: bool = False) -> Model:
+    def from_urdf(cls, source: str | os.PathLike, floating_base: bool = False,
+                  mimic: str = "independent", check_inertia: bool = True) -> Model:
         """Load a URDF file path or XML string (float64).
 
         The file is read with a hardened XML parser and pytorch-kinematics' URDF object
@@ -365,10 +366,12 @@ class Model:
         numbers in float64.  ``continuous`` joints are revolute; a joint without ``<axis>``
         turns about +X.  Fixed joints are merged; each merged link stays a named frame.
         With ``floating_base=True`` the root link gets a free joint named ``root_joint``.
+        ``mimic`` and ``check_inertia`` are passed to :func:`~torchcmtm.urdf.read_urdf`
+        (by default mimic joints stay independent, as in Pinocchio, with a warning).
         """
         from .urdf import read_urdf
 
-        tree = read_urdf(source)
+        tree = read_urdf(source, mimic=mimic, check_inertia=check_inertia)
         b = ModelBuilder(name=tree.name)
 
         def inertia_of(link_name):
@@ -619,7 +622,7 @@ class ModelBuilder:
         M = torch.stack(self._M)
         mass = M[:, 0, 0].clone()
         safe = torch.where(mass > 0, mass, torch.ones_like(mass))
-        mc = torch.stack((M[:, 4, 2], M[:, 2, 3], M[:, 3, 1]), dim=-1)  # m [c x] entries
+        mc = torch.stack((M[:, 5, 1], M[:, 3, 2], M[:, 4, 0]), dim=-1)  # entries of m [c x]
         com = torch.where((mass > 0)[:, None], mc / safe[:, None], torch.zeros_like(mc))
         C = skew(com)
         inertia = M[:, 3:, 3:] - mass[:, None, None] * (C @ C.mT)

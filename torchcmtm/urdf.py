@@ -75,16 +75,37 @@ class URDFTree:
     joints: tuple[URDFJoint, ...]
 
 
-def read_urdf(source: str | os.PathLike) -> URDFTree:
+def read_urdf(
+    source: str | os.PathLike, mimic: str = "independent", check_inertia: bool = True
+) -> URDFTree:
     """Read and validate a URDF given as a file path or as an XML string.
 
     ``source`` is treated as XML when, after stripping leading whitespace, it starts with
     ``'<'``; otherwise it is a path (a missing file raises :class:`FileNotFoundError`).
     Links without ``<inertial>`` are massless; one :class:`UserWarning` names them all.
+
+    Args:
+        mimic: what to do with ``<mimic>`` on a moving joint: ``"independent"`` (default,
+            Pinocchio's behaviour: the joint keeps its own coordinate; one warning names
+            them) or ``"error"`` (raise :class:`URDFError`).  Mimic tags on fixed joints are
+            ignored.
+        check_inertia: raise on inertias that are not positive semi-definite or violate the
+            triangle inequality (default); ``False`` downgrades that to one warning, for
+            published models with degenerate inertias.
     """
+    if mimic not in ("independent", "error"):
+        raise ValueError(f"mimic must be 'independent' or 'error', got {mimic!r}")
     robot = _build_robot(_parse_xml(_read_bytes(source)))
-    links = [_link(link) for link in robot.links]
-    joints = [_joint(joint) for joint in robot.joints]
+    bad_inertia: list[str] = []
+    links = [_link(link, check_inertia, bad_inertia) for link in robot.links]
+    if bad_inertia:
+        warnings.warn("physically inconsistent inertias accepted (check_inertia=False): "
+                      + "; ".join(bad_inertia), UserWarning, stacklevel=2)
+    joints = [_joint(joint, mimic == "error") for joint in robot.joints]
+    mimics = [j.name for j in robot.joints if j.mimic is not None and j.type != "fixed"]
+    if mimics:
+        warnings.warn(f"mimic joints are treated as independent joints: {', '.join(mimics)}",
+                      UserWarning, stacklevel=2)
     root, ordered = _check_tree(links, joints)
     massless = [link.name for link in links if not link.has_inertial]
     if massless:
@@ -157,7 +178,7 @@ def _pose(origin: Any, what: str) -> tuple[tuple[float, ...], tuple[float, ...]]
     return _floats(origin.xyz, f"{what} <origin xyz>"), _floats(origin.rpy, f"{what} <origin rpy>")
 
 
-def _link(link: Any) -> URDFLink:
+def _link(link: Any, check_inertia: bool, bad_inertia: list[str]) -> URDFLink:
     """Convert and validate one pytorch-kinematics link."""
     where = f"link {link.name!r}"
     inertial = link.inertial
@@ -170,7 +191,12 @@ def _link(link: Any) -> URDFLink:
     if mass < 0.0:
         raise URDFError(f"{where}: mass must be >= 0, found {mass}")
     inertia = _floats([getattr(inertial.inertia, k) for k in _INERTIA_KEYS], f"{where} <inertia>")
-    _check_inertia(where, inertia)
+    try:
+        _check_inertia(where, inertia)
+    except URDFError as e:
+        if check_inertia:
+            raise URDFError(f"{e}; pass check_inertia=False to accept it") from None
+        bad_inertia.append(str(e))
     return URDFLink(link.name, mass, com_xyz, com_rpy, inertia, True)
 
 
@@ -191,7 +217,7 @@ def _check_inertia(where: str, inertia: tuple[float, ...]) -> None:
         )
 
 
-def _joint(joint: Any) -> URDFJoint:
+def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
     """Convert and validate one pytorch-kinematics joint."""
     where = f"joint {joint.name!r}"
     if joint.type == "floating":
@@ -205,7 +231,7 @@ def _joint(joint: Any) -> URDFJoint:
             f"{', '.join(SUPPORTED_JOINT_TYPES)}"
         )
     moving = joint.type != "fixed"
-    if moving and joint.mimic is not None:
+    if reject_mimic and moving and joint.mimic is not None:
         raise URDFError(
             f"{where}: mimic joints are not supported (it mimics {joint.mimic.joint!r})"
         )
