@@ -1,5 +1,6 @@
 """torchcmtm: batched kinematics, inverse dynamics and their analytical Jacobians (CMTM)."""
 
+from ._checks import check_finite
 from .dynamics import Dynamics, inverse_dynamics
 from .jacobians import (
     CoordinateJet,
@@ -35,4 +36,5 @@ __all__ = [
     "composite_blocks",
     "coordinate_jet",
     "velocity_from_qdot",
+    "check_finite",
 ]

@@ -1,9 +1,30 @@
-"""Argument checks shared by the public functions (cheap, no host synchronisation)."""
+"""Argument checks shared by the public functions (cheap, no host synchronisation).
+
+Non-finite inputs (NaN, Inf) propagate to the outputs by default: checking them needs a host
+synchronisation.  Inside ``with check_finite():`` every state passed to a public function is
+checked and a ValueError names the offending argument.
+"""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 from torch import Tensor
+
+_CHECK_FINITE = [False]
+
+
+@contextlib.contextmanager
+def check_finite(enabled: bool = True) -> Iterator[None]:
+    """Within this context, non-finite q, qd, qdd (and gravity) raise ValueError."""
+    previous = _CHECK_FINITE[0]
+    _CHECK_FINITE[0] = enabled
+    try:
+        yield
+    finally:
+        _CHECK_FINITE[0] = previous
 
 
 def as_state(model, q, qd=None, qdd=None) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
@@ -37,6 +58,8 @@ def _tensor(name: str, x, model, n: int) -> Tensor:
     if x.ndim < 1 or x.shape[-1] != n:
         raise ValueError(f"{name} must have shape (*B, {n}) for model {model.name!r}, "
                          f"got {tuple(x.shape)}")
+    if _CHECK_FINITE[0] and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or Inf values (check_finite is enabled)")
     return x
 
 

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .spatial import A_matrix, apply_A, apply_A_inv, motion_cross, vec
+from .spatial import A_matrix, A_vec, apply_A_inv, cross_motion, motion_cross, vec
 
 
 class CMTM(NamedTuple):
@@ -52,7 +52,7 @@ def cmtm_inv(X: CMTM) -> CMTM:
     """Inverse ``X(A, v, vd)^{-1} = X(A^{-1}, -A v, -A vd)`` (ERRATA sec. 2)."""
     Rt = X.R.mT
     p = -(Rt @ X.p[..., None])[..., 0]
-    return CMTM(Rt, p, -vec(apply_A, X.R, X.p, X.v), -vec(apply_A, X.R, X.p, X.vd))
+    return CMTM(Rt, p, -A_vec(X.R, X.p, X.v), -A_vec(X.R, X.p, X.vd))
 
 
 def cmtm_identity(batch_shape=(), dtype=None, device=None) -> CMTM:
@@ -102,37 +102,34 @@ def xi_cross(xi: Tensor) -> Tensor:
     return _blocks([[a, O, O], [z, a, O], [e, z, a]])
 
 
-def joint_variation_world(
-    R: Tensor, p: Tensor, v: Tensor, vd: Tensor, v_rel: Tensor, a_rel: Tensor, K: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
+def joint_variation_world(a: Tensor, nu: Tensor, sigma: Tensor, alpha: Tensor,
+                          varsigma: Tensor) -> Tensor:
     """World-frame columns ``X_k S_k^{p(k)} G_k`` of a joint's variations (eqs. 24, 50, 57).
 
-    For link k with world pose ``A_k = A(p, R)``, local velocity/acceleration ``v, vd`` (the
-    CMTM ``X_k``), joint twist ``v_rel = K psi`` and joint acceleration ``a_rel = K psidot``,
-    returns the 18-vectors ``X_k S(v_rel, a_rel) [K; 0; 0]``, ``... [0; K; 0]`` and
-    ``... [0; 0; K]``: the variation of the world CMTM jet caused by ``d theta``, ``d psi``
-    and ``d psidot`` of each joint column.  With the factorisation ``X_k^j = X_j^{-1} X_k``
-    (eq. 40), the Jacobian block of eq. (57) is ``local_variation(X_j, .)`` of these columns.
+    For one DoF of link k with world axis ``a = A_k K``, the link's CMTM ``X_k = X(A_k, v_k,
+    vd_k)`` and joint screw ``S_k^{p(k)} = S(v_rel, a_rel)`` (``v_rel = K psi``,
+    ``a_rel = K psidot``), returns the 18-vectors ``X_k S_k^{p(k)} [K; 0; 0]``,
+    ``... [0; K; 0]`` and ``... [0; 0; K]`` -- the variation of the world CMTM caused by
+    ``d theta``, ``d psi`` and ``d psidot``.  With ``X_k^j = X_j^{-1} X_k`` (eq. 40) the
+    Jacobian block of eq. (57) is :func:`local_variation` of these columns.
 
     Block form: ``X = blkdiag(A) [[E, O, O], [V, E, O], [(Vd + V^2)/2, V, E]]`` with
-    ``V = [v .]``, ``Vd = [vd .]`` (eq. 17), and S of eq. (24).
-    Shapes: R (*, 3, 3), p (*, 3), v, vd, v_rel, a_rel (*, 6), K (*, 6) one column per entry
-    of *; returns three (*, 18) tensors.
+    ``V = [v .]``, ``Vd = [vd .]`` (eq. 17) and S of eq. (24); pushed through ``A_k`` with
+    ``A [x .] A^{-1} = [(A x) .]`` (eq. 10), every product becomes a motion cross product of
+    world-frame 6-vectors: ``nu = A_k v_k``, ``sigma = A_k v_rel``, ``alpha = A_k vd_k``,
+    ``varsigma = A_k a_rel``.
+
+    Args: a, nu, sigma, alpha, varsigma: (*, 6).
+    Returns: (*, 3, 3, 6): ``[column (d theta, d psi, d psidot), block (1, 2, 3), 6]``.
     """
-    V, Vd = motion_cross(v), motion_cross(vd)
-    Vr, Ar = motion_cross(v_rel), motion_cross(a_rel)
-    K = K[..., None]
-    VrK = Vr @ K
-    # S_k^{p(k)} G_k columns (eq. 24 with G of eq. 50)
-    s_theta = (K, -VrK, -0.5 * (Ar @ K - Vr @ VrK))
-    s_psi = (torch.zeros_like(K), K, -0.5 * VrK)
-    s_psidot = (torch.zeros_like(K), torch.zeros_like(K), 0.5 * K)
-    out = []
-    for s1, s2, s3 in (s_theta, s_psi, s_psidot):
-        Vs1 = V @ s1
-        t = torch.cat((s1, Vs1 + s2, 0.5 * (Vd @ s1 + V @ Vs1) + V @ s2 + s3), dim=-1)
-        out.append(apply_A(R, p, t).mT.reshape(t.shape[:-2] + (18,)))
-    return out[0], out[1], out[2]
+    cm = cross_motion
+    s_a, n_a = cm(sigma, a), cm(nu, a)
+    z = torch.zeros_like(a)
+    theta = (a, n_a - s_a,
+             0.5 * (cm(alpha, a) + cm(nu, n_a) - cm(varsigma, a) + cm(sigma, s_a)) - cm(nu, s_a))
+    psi = (z, a, n_a - 0.5 * s_a)
+    psidot = (z, z, 0.5 * a)
+    return torch.stack([torch.stack(col, dim=-2) for col in (theta, psi, psidot)], dim=-3)
 
 
 def local_variation(R: Tensor, p: Tensor, v: Tensor, Y: Tensor) -> Tensor:

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
 from .model import Model
-from .spatial import apply_A_invT, cross_motion_T, vec
+from .spatial import A_invT_vec, cross_motion_T, inertia_apply
 
 GRAVITY = (0.0, 0.0, -9.81)
 
@@ -34,14 +34,28 @@ class Dynamics(NamedTuple):
     kin: Kinematics
 
 
-def link_forces(M: Tensor, v: Tensor, vd: Tensor, f_ext: Tensor | None = None) -> Tensor:
+def check_f_ext(model: Model, f_ext) -> Tensor | None:
+    """Validate external link wrenches ``(*B, L, 6)`` (or None)."""
+    if f_ext is None:
+        return None
+    if not isinstance(f_ext, Tensor) or f_ext.ndim < 2 or f_ext.shape[-2:] != (model.n_links, 6):
+        shape = tuple(f_ext.shape) if isinstance(f_ext, Tensor) else type(f_ext).__name__
+        raise ValueError(f"f_ext must be a tensor of shape (*B, {model.n_links}, 6), "
+                         f"got {shape}")
+    if f_ext.dtype != model.dtype or f_ext.device != model.device:
+        raise TypeError(f"f_ext must have the model's dtype {model.dtype} and device "
+                        f"{model.device}, got {f_ext.dtype} on {f_ext.device}")
+    return f_ext
+
+
+def link_forces(model: Model, v: Tensor, vd: Tensor, f_ext: Tensor | None = None) -> Tensor:
     """Rigid-body equation (13): ``f = M vd - [v .]^T M v`` (minus external wrenches).
 
-    M (*, L, 6, 6), v, vd (*, L, 6) local; f_ext (*, L, 6) local wrenches applied to the
-    links, or None.  Returns (*, L, 6).
+    v, vd (*, L, 6) local twists and accelerations; f_ext (*, L, 6) local wrenches applied
+    to the links, or None.  Returns (*, L, 6).
     """
-    Mv = (M @ v[..., None])[..., 0]
-    f = (M @ vd[..., None])[..., 0] - cross_motion_T(v, Mv)
+    m, h, Ibar = model.inertia_params()
+    f = inertia_apply(m, h, Ibar, vd) - cross_motion_T(v, inertia_apply(m, h, Ibar, v))
     return f if f_ext is None else f - f_ext
 
 
@@ -55,7 +69,7 @@ def joint_forces(model: Model, kin: Kinematics, f_link: Tensor) -> Tensor:
     f = to_levels(model, f_link.expand(batch + f_link.shape[-2:]), -2)
     Rr, pr = to_levels(model, kin.R_rel, -3), to_levels(model, kin.p_rel, -2)
     for d in range(model.n_levels - 1, 0, -1):
-        to_parent = vec(apply_A_invT, Rr[d], pr[d], f[d])
+        to_parent = A_invT_vec(Rr[d], pr[d], f[d])
         f[d - 1] = f[d - 1].index_add(-2, model.level_parent[d], to_parent)
     return from_levels(model, f, -2)
 
@@ -77,15 +91,7 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         ``f_joint`` equals ``data.f``.
     """
     kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
-    if f_ext is not None:
-        if not isinstance(f_ext, Tensor) or f_ext.shape[-2:] != (model.n_links, 6):
-            shape = tuple(f_ext.shape) if isinstance(f_ext, Tensor) else type(f_ext).__name__
-            raise ValueError(f"f_ext must be a tensor of shape (*B, {model.n_links}, 6), "
-                             f"got {shape}")
-        if f_ext.dtype != model.dtype or f_ext.device != model.device:
-            raise TypeError(f"f_ext must have the model's dtype {model.dtype} and device "
-                            f"{model.device}, got {f_ext.dtype} on {f_ext.device}")
-    f_link = link_forces(model.M(), kin.v, kin.vd, f_ext)
+    f_link = link_forces(model, kin.v, kin.vd, check_f_ext(model, f_ext))
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
     return Dynamics(tau, f_joint, f_link, kin)

@@ -40,21 +40,27 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ._batching import default_chunk, in_chunks
 from ._checks import as_state
-from .cmtm import joint_variation_world
-from .dynamics import GRAVITY, inverse_dynamics
+from .cmtm import joint_variation_world, local_variation
+from .dynamics import GRAVITY, check_f_ext, inverse_dynamics, joint_forces, link_forces
 from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
 from .model import JointType, Model
 from .spatial import (
-    A_matrix,
-    D_matrix,
-    apply_A_invT,
+    A_invT_vec,
+    A_vec,
+    apply_A_T,
+    cross,
     force_cross,
+    force_cross_vec,
+    inertia_apply,
+    inertia_matrix_from_params,
+    inertia_transform,
     motion_cross,
+    rot,
     skew,
     so3_exp,
     so3_right_jacobian_jet,
-    vec,
 )
 
 COORDS = ("tangent", "q")
@@ -74,61 +80,114 @@ class Jacobian(NamedTuple):
 # --- shared building blocks ------------------------------------------------------------------
 
 
-def _A_inv(R: Tensor, p: Tensor) -> Tensor:
-    Rt = R.mT
-    return A_matrix(Rt, -(Rt @ p[..., None])[..., 0])
+class _Columns(NamedTuple):
+    """World-frame quantities shared by the Jacobian families.
 
-
-def _columns(model: Model, kin: Kinematics) -> Tensor:
-    """World columns ``rho`` of every DoF, (*B, 3, nv, 18) for (d theta, d psi, d psidot)."""
-    dl = model.dof_link
-    return torch.stack(joint_variation_world(
-        kin.R[..., dl, :, :], kin.p[..., dl, :], kin.v[..., dl, :], kin.vd[..., dl, :],
-        kin.v_rel[..., dl, :], kin.a_rel[..., dl, :], model.K_dof), dim=-3)
-
-
-def _world_inertia(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
-    """World-frame ``M^w``, ``D^w`` (eq. 15 corrected) and twist ``A v`` of every link."""
-    Ainv = _A_inv(kin.R, kin.p)
-    Mw = Ainv.mT @ model.M() @ Ainv
-    nu = (A_matrix(kin.R, kin.p) @ kin.v[..., None])[..., 0]
-    return Mw, D_matrix(Mw, nu), nu
-
-
-def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
-    """``M^_j``, ``D^_j`` of eqs. (97)-(98) in the world frame, and ``G^_j``.
-
-    World-frame forms: ``M^^w_j = sum_{k in C^(j)} M^w_k`` and
-    ``D^^w_j = D^w_j + sum_{k in C(j)} (D^^w_k - M^^w_k [sigma_k .])`` with the world joint
-    twist ``sigma_k = A_k K_k psi_k``; ``G^^w_j = D^^w_j - M^^w_j [(A_j v_j) .]``.
-    Level-by-level backward recursion.  Returns three (*B, L, 6, 6) tensors (world frame).
+    a (*B, nv, 6): world axes ``A_k K`` of every DoF.
+    rho (*B, nv, 3, 3, 6): :func:`~torchcmtm.cmtm.joint_variation_world` of every DoF.
+    nu (*B, L, 6): world twists ``A_j v_j``; sigma (*B, L, 6): world joint twists.
     """
-    Mw, Dw, nu = _world_inertia(model, kin)
-    sigma = (A_matrix(kin.R, kin.p) @ kin.v_rel[..., None])[..., 0]
-    batch = torch.broadcast_shapes(Mw.shape[:-3], kin.R.shape[:-3])
-    Mh = to_levels(model, Mw.expand(batch + Mw.shape[-3:]), -3)
-    Dh = to_levels(model, Dw.expand(batch + Dw.shape[-3:]), -3)
+
+    a: Tensor
+    rho: Tensor
+    nu: Tensor
+    sigma: Tensor
+
+
+def _columns(model: Model, kin: Kinematics) -> _Columns:
+    R, p, dl = kin.R, kin.p, model.dof_link
+    nu, sigma = A_vec(R, p, kin.v), A_vec(R, p, kin.v_rel)
+    alpha, varsigma = A_vec(R, p, kin.vd), A_vec(R, p, kin.a_rel)
+    a = A_vec(R[..., dl, :, :], p[..., dl, :], model.K_dof)
+    rho = joint_variation_world(a, nu[..., dl, :], sigma[..., dl, :], alpha[..., dl, :],
+                                varsigma[..., dl, :])
+    return _Columns(a, rho, nu, sigma)
+
+
+def _column_matrix(rho: Tensor, blocks: slice) -> Tensor:
+    """(*B, nv, 3, 3, 6) -> (*B, 6 n_blocks, 3 nv): columns ordered [theta | psi | psidot]."""
+    x = rho[..., blocks, :]                                      # (*B, nv, 3, nb, 6)
+    x = x.movedim(-4, -1).movedim(-4, -2)                        # (*B, nb, 6, 3, nv)
+    return x.flatten(-2).flatten(-3, -2)
+
+
+class _Composite(NamedTuple):
+    """World-frame link blocks: inertia ``(m, h, Ibar)`` and 6x6 ``M``, ``G = D - M [nu .]``."""
+
+    m: Tensor
+    h: Tensor
+    Ibar: Tensor
+    M: Tensor
+    G: Tensor
+
+
+def _world_links(model: Model, kin: Kinematics, nu: Tensor):
+    """World-frame inertia (origin form), its 6x6 matrix, momentum and ``[nu .]^T M``."""
+    batch = kin.R.shape[:-3]
+    m, h, Ibar = inertia_transform(kin.R, kin.p, *model.inertia_params())
+    m = m.expand(batch + m.shape[-1:])
+    M = inertia_matrix_from_params(m, h, Ibar)
+    mu = inertia_apply(m, h, Ibar, nu)
+    Q = motion_cross(nu).mT @ M
+    return m, h, Ibar, M, mu, Q
+
+
+def _link_blocks(model: Model, kin: Kinematics, nu: Tensor) -> _Composite:
+    """``M^w_j`` and ``G^w_j = D^w_j - M^w_j [nu_j .]`` of each single link (eqs. 15, 62)."""
+    m, h, Ibar, M, mu, Q = _world_links(model, kin, nu)
+    return _Composite(m, h, Ibar, M, -force_cross(mu) - Q - M @ motion_cross(nu))
+
+
+def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Composite:
+    """Composite blocks ``M^_j``, ``G^_j`` of eqs. (97)-(98) in the world frame.
+
+    In the world frame the recursion is a subtree sum: ``M^^w_j = sum_{k in C^(j)} M^w_k``
+    and ``D^^w_j = -[mu^_j .] - sum_{k in C^(j)} [nu_k .]^T M^w_k - sum_{k in C(j)} M^^w_k
+    [sigma_k .]`` with the momenta ``mu_k = M^w_k nu_k`` (eq. 15 corrected, summed) and the
+    world joint twists ``sigma_k``; level by level from the leaves.
+    """
+    m, h, Ibar, _, mu, Q = _world_links(model, kin, nu)
+    link_dims = (-1, -2, -3, -2, -3)                             # of m, h, Ibar, mu, Q
+    acc = [to_levels(model, x, d) for x, d in zip((m, h, Ibar, mu, Q), link_dims)]
     Sx = to_levels(model, motion_cross(sigma), -3)
     for d in range(model.n_levels - 1, 0, -1):
         idx = model.level_parent[d]
-        Mh[d - 1] = Mh[d - 1].index_add(-3, idx, Mh[d])
-        Dh[d - 1] = Dh[d - 1].index_add(-3, idx, Dh[d] - Mh[d] @ Sx[d])
-    Mh, Dh = from_levels(model, Mh, -3), from_levels(model, Dh, -3)
-    return Mh, Dh, Dh - Mh @ motion_cross(nu)
+        Md = inertia_matrix_from_params(acc[0][d], acc[1][d], acc[2][d])
+        send = (acc[0][d], acc[1][d], acc[2][d], acc[3][d], acc[4][d] + Md @ Sx[d])
+        for part, x, dim in zip(acc, send, link_dims):
+            part[d - 1] = part[d - 1].index_add(dim, idx, x)
+    m, h, Ibar, mu, Qh = (from_levels(model, part, d) for part, d in zip(acc, link_dims))
+    M = inertia_matrix_from_params(m, h, Ibar)
+    return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - M @ motion_cross(nu))
 
 
-def _descendant_columns(model: Model, kin: Kinematics, rho: Tensor, Mh: Tensor, Gh: Tensor,
+def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
+    """``M^_j``, ``D^_j`` (eqs. 97-98) and ``G^_j = D^_j - M^_j [(A_j v_j) .]``, world frame.
+
+    Returns three (*B, L, 6, 6) tensors; ``A_j^T M^w A_j`` is the paper's local ``M^_j``.
+    """
+    cols = _columns(model, kin)
+    c = _composite(model, kin, cols.nu, cols.sigma)
+    return c.M, c.G + c.M @ motion_cross(cols.nu), c.G
+
+
+def _descendant_columns(model: Model, kin: Kinematics, cols: _Columns, comp: _Composite,
                         f_joint: Tensor) -> Tensor:
-    """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, 3, nv, 6).
+    """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, 6, 3 nv).
 
-    The second case of eq. (78), with eq. (74) corrected; world frame.
+    The second case of eq. (78) with eq. (74) corrected, in the world frame:
+    ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a`` (the last term for d theta only).
     """
     dl = model.dof_link
-    Gk, Mk = Gh[..., dl, :, :].unsqueeze(-4), Mh[..., dl, :, :].unsqueeze(-4)
-    psi = (Gk @ rho[..., 6:12, None] + 2 * Mk @ rho[..., 12:, None])[..., 0]
-    fK = (force_cross(f_joint[..., dl, :]) @ model.K_dof[..., None])[..., 0]
-    fK_world = vec(apply_A_invT, kin.R[..., dl, :, :], kin.p[..., dl, :], fK)
-    return torch.cat((psi[..., :1, :, :] - fK_world.unsqueeze(-3), psi[..., 1:, :, :]), dim=-3)
+    a, rho = cols.a, cols.rho
+    G = comp.G[..., dl, :, :]
+    m, h, Ibar = comp.m[..., dl], comp.h[..., dl, :], comp.Ibar[..., dl, :, :]
+    f_world = A_invT_vec(kin.R, kin.p, f_joint)[..., dl, :]
+    psi_theta = (rot(G, rho[..., 0, 1, :]) + 2 * inertia_apply(m, h, Ibar, rho[..., 0, 2, :])
+                 - force_cross_vec(f_world, a))
+    psi_psi = rot(G, a) + 2 * inertia_apply(m, h, Ibar, rho[..., 1, 2, :])
+    psi_psidot = inertia_apply(m, h, Ibar, a)
+    return torch.cat([x.mT for x in (psi_theta, psi_psi, psi_psidot)], dim=-1)
 
 
 def _split(x: Tensor) -> Jacobian:
@@ -289,7 +348,7 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
             Rt = so3_exp(r).mT
             pd, pdd = qdot[..., sl][..., :3], qddot[..., sl][..., :3]
             vl = (Rt @ pd[..., None])[..., 0]
-            vld = (Rt @ pdd[..., None])[..., 0] - torch.linalg.cross(w, vl)
+            vld = (Rt @ pdd[..., None])[..., 0] - cross(w, vl)
             w, wd = torch.cat((vl, w), -1), torch.cat((vld, wd), -1)
         qd = torch.cat((qd[..., :sl.start], w, qd[..., sl.stop:]), -1)
         qdd = torch.cat((qdd[..., :sl.start], wd, qdd[..., sl.stop:]), -1)
@@ -309,6 +368,7 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     ``jacfwd`` of ``[log(A_j^{-1} A_j(q + dq)); v_j; vd_j]`` of :func:`forward_kinematics`
     w.r.t. the joint variations.  ``gravity`` (None: the kinematic acceleration, as
     ``forward_kinematics``) shifts ``vd`` by the base acceleration ``[-g; 0]``.
+    ``J_(j,k) = S_j^{-1} X_j^{-1} (X_k S_k^{p(k)} G_k)`` (eqs. 57, 59 with eq. 40).
 
     Args:
         links: link indices/names to return (default all): the cost is O(N) per link.
@@ -321,17 +381,23 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    rho = _columns(model, kin)                                   # (*B, 3, nv, 18)
-    cols = rho.transpose(-3, -2).flatten(-2).mT                  # (*B, nv, 54) -> (*B,54,nv)
-    cols = torch.cat(cols.split(18, dim=-2), dim=-1)             # (*B, 18, 3nv)
-    Ainv = _A_inv(kin.R[..., sel, :, :], kin.p[..., sel, :]).unsqueeze(-3)  # (*B,n,1,6,6)
-    c1, c2, c3 = (c.unsqueeze(-3) for c in cols.split(6, dim=-2))  # (*B, 1, 6, 3nv)
-    y1, y2, y3 = (Ainv[..., 0, :, :] @ c for c in (c1, c2, c3))
-    y3 = 2 * y3 - motion_cross(kin.v[..., sel, :]) @ y2
-    dx = torch.cat((y1, y2, y3), dim=-2)                         # (*B, n, 18, 3nv)
+    C = _column_matrix(_columns(model, kin).rho, slice(None)).unsqueeze(-3)  # (*B,1,18,3nv)
+    dx = local_variation(kin.R[..., sel, :, :], kin.p[..., sel, :], kin.v[..., sel, :], C)
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
     jac = _split(_masked(mask, dx))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
+
+
+def _to_local_wrench(kin: Kinematics, sel: Tensor, W: Tensor) -> Tensor:
+    """World wrench columns (*B, n, 6, m) to the frames of links ``sel``: ``A_j^T W``."""
+    return apply_A_T(kin.R[..., sel, :, :], kin.p[..., sel, :], W)
+
+
+def _pair_blocks(model: Model, sel: Tensor, comp: _Composite, C23: Tensor) -> Tensor:
+    """``G_j rho2 + 2 M_j rho3`` for links ``sel`` on their ancestor pairs, world frame."""
+    left = torch.cat((comp.G[..., sel, :, :], 2 * comp.M[..., sel, :, :]), dim=-1)
+    mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
+    return _masked(mask, left @ C23.unsqueeze(-3))                # (*B, n, 6, 3nv)
 
 
 def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -347,30 +413,11 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    Mw, Dw, nu = _world_inertia(model, kin)
-    Gw = Dw - Mw @ motion_cross(nu)
-    jac = _left_times_columns(model, kin, sel, Mw[..., sel, :, :], Gw[..., sel, :, :],
-                              _columns(model, kin))
+    cols = _columns(model, kin)
+    blocks = _pair_blocks(model, sel, _link_blocks(model, kin, cols.nu),
+                          _column_matrix(cols.rho, slice(1, 3)))
+    jac = _split(_to_local_wrench(kin, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
-
-
-def _left_times_columns(model, kin, sel, Ml, Gl, rho, Psi=None) -> Jacobian:
-    """``A_j^T (G_j rho2 + 2 M_j rho3)`` on ancestor pairs (+ ``A_j^T Psi`` on descendants)."""
-    r23 = torch.cat(rho[..., 6:].unbind(-3), dim=-2).mT          # (*B, 12, 3nv)
-    left = torch.cat((Gl, 2 * Ml), dim=-1)                       # (*B, n, 6, 12)
-    world = left @ r23.unsqueeze(-3)                             # (*B, n, 6, 3nv)
-    mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
-    world = _masked(mask, world)
-    if Psi is not None:
-        dmask = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
-        dmask = dmask.repeat(1, 3)[:, None, :]
-        psi = torch.cat(Psi.unbind(-3), dim=-2).mT.unsqueeze(-3)  # (*B, 1, 6, 3nv)
-        world = world + _masked(dmask, psi)
-    Rs, ps = kin.R[..., sel, :, :], kin.p[..., sel, :]
-    Rt = Rs.mT
-    lin = Rt @ world[..., :3, :]
-    ang = Rt @ (world[..., 3:, :] - torch.linalg.cross(ps[..., None, :], world[..., :3, :].mT).mT)
-    return _split(torch.cat((lin, ang), dim=-2))
 
 
 def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -389,23 +436,27 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     dyn = inverse_dynamics(model, q, qd, qdd, gravity, f_ext)
     kin = dyn.kin
     sel = _link_selection(model, links)
-    Mh, _, Gh = composite_blocks(model, kin)
-    rho = _columns(model, kin)
-    Psi = _descendant_columns(model, kin, rho, Mh, Gh, dyn.f_joint)
-    jac = _left_times_columns(model, kin, sel, Mh[..., sel, :, :], Gh[..., sel, :, :], rho,
-                              Psi)
+    cols = _columns(model, kin)
+    comp = _composite(model, kin, cols.nu, cols.sigma)
+    blocks = _pair_blocks(model, sel, comp, _column_matrix(cols.rho, slice(1, 3)))
+    desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
+    Psi = _descendant_columns(model, kin, cols, comp, dyn.f_joint).unsqueeze(-3)
+    blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
+    jac = _split(_to_local_wrench(kin, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
 def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
                     qdd: Tensor | None = None, coords: str = "tangent",
                     rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY,
-                    f_ext: Tensor | None = None) -> Jacobian:
+                    f_ext: Tensor | None = None, chunk_size: int | None = -1) -> Jacobian:
     """``d tau / d(q, qd, qdd)`` = ``K^T N`` (eqs. 39, 78), each ``(*B, nv, nv)``.
 
     Equals ``jacfwd`` of ``inverse_dynamics(model, q, qd, qdd).tau`` w.r.t. the joint
     variations; in tangent coordinates it equals Pinocchio's ``computeRNEADerivatives``
     (``dtau_dq``, ``dtau_dv``, ``M``), and ``dtau/dqdd`` is the mass matrix in both.
+    Row r (link j) against column c (link k): ``a_r^T (G^_j rho2_c + 2 M^_j rho3_c)`` if
+    ``k in P^(j)`` and ``a_r^T Psi_c`` if ``k in C(j)``, with the world axis ``a_r = A_j K_r``.
 
     Args:
         model, q, qd, qdd, gravity, f_ext: as :func:`~torchcmtm.inverse_dynamics`.
@@ -415,31 +466,47 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             (:func:`velocity_from_qdot` gives the matching ``qd``, ``qdd``).
         rows: joints (indices in model order or names) whose torque rows are wanted; only
             their DoF rows are returned, ``(*B, n_rows, nv)``, each in O(N).
+        chunk_size: samples per chunk of the flattened batch; -1 picks a cache-friendly size
+            on CPU (no chunking on GPUs), None disables chunking.
     """
     _check_coords(coords)
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    dyn = inverse_dynamics(model, q, qd, qdd, gravity, f_ext)
-    kin = dyn.kin
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
     if rows is None:
         r = torch.arange(model.nv, device=model.device)
     else:
         joints = [rows] if isinstance(rows, (int, str)) else list(rows)
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
-    Mh, _, Gh = composite_blocks(model, kin)
-    rho = _columns(model, kin)                                   # (*B, 3, nv, 18)
-    Psi = _descendant_columns(model, kin, rho, Mh, Gh, dyn.f_joint)
-    a = rho[..., 0, r, :6]                                       # world axes A_j K_j (rows)
-    jl = model.dof_link[r]
-    ell = torch.cat(((a[..., None, :] @ Gh[..., jl, :, :])[..., 0, :],
-                     2 * (a[..., None, :] @ Mh[..., jl, :, :])[..., 0, :]), dim=-1)
-    r23 = torch.cat(rho[..., 6:].unbind(-3), dim=-2).mT          # (*B, 12, 3nv)
-    psi = torch.cat(Psi.unbind(-3), dim=-2).mT                   # (*B, 6, 3nv)
-    anc = model.anc_dof[r].repeat(1, 3)
-    desc = model.desc_dof[r].repeat(1, 3)
-    out = _masked(anc, ell @ r23) + _masked(desc, a @ psi)
-    jac = _split(out)
-    return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
+    g = base_acceleration(model, gravity)
+
+    def run(model, q, qd, qdd, base_acc, f_ext):
+        kin = kinematics(model, q, qd, qdd, base_acc)
+        f_joint = joint_forces(model, kin, link_forces(model, kin.v, kin.vd, f_ext))
+        cols = _columns(model, kin)
+        comp = _composite(model, kin, cols.nu, cols.sigma)
+        Psi = _descendant_columns(model, kin, cols, comp, f_joint)      # (*B, 6, 3nv)
+        a = cols.a[..., r, :]                                           # (*B, n_r, 6)
+        jl = model.dof_link[r]
+        ell = torch.cat(((a[..., None, :] @ comp.G[..., jl, :, :])[..., 0, :],
+                         2 * inertia_apply(comp.m[..., jl], comp.h[..., jl, :],
+                                           comp.Ibar[..., jl, :, :], a)), dim=-1)
+        C23 = _column_matrix(cols.rho, slice(1, 3))                     # (*B, 12, 3nv)
+        out = torch.where(model.anc_dof[r].repeat(1, 3), ell @ C23, a @ Psi)
+        if not model.is_chain:
+            out = _masked(model.pair_dof[r].repeat(1, 3), out)
+        jac = _split(out)
+        if coords == "q":
+            jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
+        return jac
+
+    f_ext = check_f_ext(model, f_ext)
+    if g is not None:
+        batch = torch.broadcast_shapes(batch, g.shape[:-1])
+    if f_ext is not None:
+        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
+    return in_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, base_acc=g, f_ext=f_ext),
+                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2), batch, chunk)
 
 
 __all__ = [

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ._checks import as_state, as_vector
 from .model import JointType, Model
-from .spatial import apply_A_inv, cross_motion, skew, so3_exp, vec
+from .spatial import A_inv_vec, cross_motion, rot, skew, so3_exp
 
 
 class Kinematics(NamedTuple):
@@ -112,7 +112,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
     L = model.n_links
     R_J, p_J = joint_transforms(model, q)
     R_rel = model.R_off @ R_J
-    p_rel = model.p_off + (model.R_off @ p_J[..., None])[..., 0]
+    p_rel = model.p_off + rot(model.R_off, p_J)
     v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
     a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
     R_rel = R_rel.expand(batch + (L, 3, 3))
@@ -125,16 +125,16 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
             R, p, v = Rr[0], pr[0], vr[0]
             vd = ar[0]
             if base_acc is not None:
-                vd = vd + vec(apply_A_inv, Rr[0], pr[0], base_acc[..., None, :])
+                vd = vd + A_inv_vec(Rr[0], pr[0], base_acc[..., None, :])
         else:
             idx = model.level_parent[d]
             Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
             vp, vdp = vs[-1].index_select(-2, idx), vds[-1].index_select(-2, idx)
             R = Rp @ Rr[d]                                           # eq. 44
-            p = pp + (Rp @ pr[d][..., None])[..., 0]
-            vp_local = vec(apply_A_inv, Rr[d], pr[d], vp)            # A_j^{i -1} v_i
+            p = pp + rot(Rp, pr[d])
+            vp_local = A_inv_vec(Rr[d], pr[d], vp)                   # A_j^{i -1} v_i
             v = vr[d] + vp_local                                     # eq. 46
-            vd = ar[d] + vec(apply_A_inv, Rr[d], pr[d], vdp) + cross_motion(vp_local, vr[d])
+            vd = ar[d] + A_inv_vec(Rr[d], pr[d], vdp) + cross_motion(vp_local, vr[d])
         Rs.append(R)
         ps.append(p)
         vs.append(v)
@@ -186,9 +186,9 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameM
     vl = torch.where(on_world[:, None], 0.0, kin.v.index_select(-2, links))
     vdl = torch.where(on_world[:, None], 0.0, kin.vd.index_select(-2, links))
     R = Rl @ Rf
-    p = pl + (Rl @ pf[..., None])[..., 0]
-    v = vec(apply_A_inv, Rf, pf, vl)
-    vd = vec(apply_A_inv, Rf, pf, vdl)
+    p = pl + rot(Rl, pf)
+    v = A_inv_vec(Rf, pf, vl)
+    vd = A_inv_vec(Rf, pf, vdl)
     return FrameMotion(R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:]),
                        v.expand(batch + v.shape[-2:]), vd.expand(batch + vd.shape[-2:]))
 

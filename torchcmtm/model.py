@@ -39,6 +39,7 @@ from torch import Tensor
 from .spatial import (
     A_matrix,
     inertia_matrix,
+    inertia_params,
     matrix_to_quat,
     quat_to_rotvec,
     rotvec_to_quat,
@@ -226,6 +227,8 @@ class Model:
         dl = self.dof_link
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
+        self.pair_dof = self.anc_dof | self.desc_dof                 # related DoF pairs
+        self.is_chain = bool(self.pair_dof.all())                   # serial chain
         # joint-type groups for vectorised joint transforms
         self.type_links: dict[JointType, Tensor] = {}
         self.type_dofs: dict[JointType, Tensor] = {}
@@ -261,6 +264,10 @@ class Model:
     def M(self) -> Tensor:
         """Spatial inertia of every link (eq. 11), (*Bm, L, 6, 6), local frames."""
         return inertia_matrix(self.mass, self.com, self.inertia)
+
+    def inertia_params(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Link inertias about the link origins, ``(m, m c, Ibar)`` (*Bm, L, ...), local."""
+        return inertia_params(self.mass, self.com, self.inertia)
 
     def joint_index(self, name: str) -> int:
         """Index (model order) of the moving joint ``name``."""

@@ -98,6 +98,44 @@ def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
     return torch.cat((top, bottom), dim=-2)
 
 
+def inertia_params(mass: Tensor, com: Tensor, inertia_com: Tensor
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """Inertia about the frame origin as ``(m, h, Ibar)``: ``h = m c``, ``Ibar = I_c - m [c x]^2``.
+
+    The 6x6 matrix of eq. (11) is ``[[m E, -[h x]], [[h x], Ibar]]``; in this form inertias
+    of bodies expressed in one frame add.  mass (*,), com (*, 3), inertia_com (*, 3, 3).
+    """
+    C = skew(com)
+    return mass, mass[..., None] * com, inertia_com - mass[..., None, None] * (C @ C)
+
+
+def inertia_apply(m: Tensor, h: Tensor, Ibar: Tensor, x: Tensor) -> Tensor:
+    """``M @ x`` for twists x (*, 6) from the origin form: ``[m x - h x w; h x x + Ibar w]``."""
+    xl, xa = x[..., :3], x[..., 3:]
+    return torch.cat((m[..., None] * xl - cross(h, xa), cross(h, xl) + rot(Ibar, xa)), dim=-1)
+
+
+def inertia_transform(R: Tensor, p: Tensor, m: Tensor, h: Tensor, Ibar: Tensor
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+    """Origin-form inertia of a body seen from the parent frame, ``A^{-T} M A^{-1}``.
+
+    ``(R, p)`` is the body frame in the parent frame.  Returns ``(m, m p + R h,
+    R Ibar R^T - m [p x]^2 - [p x][h' x] - [h' x][p x])`` with ``h' = R h`` (parallel axes).
+    """
+    hr = rot(R, h)
+    P, H = skew(p), skew(hr)
+    I = R @ Ibar @ R.mT - m[..., None, None] * (P @ P) - P @ H - H @ P
+    return m, m[..., None] * p + hr, I
+
+
+def inertia_matrix_from_params(m: Tensor, h: Tensor, Ibar: Tensor) -> Tensor:
+    """The 6x6 ``M`` of eq. (11) from the origin form ``(m, h, Ibar)``. -> (*, 6, 6)."""
+    H = skew(h)
+    eye = torch.eye(3, dtype=H.dtype, device=H.device)
+    top = torch.cat((m[..., None, None] * eye, -H), dim=-1)
+    return torch.cat((top, torch.cat((H, Ibar.expand_as(H)), dim=-1)), dim=-2)
+
+
 def D_matrix(M: Tensor, v: Tensor) -> Tensor:
     """``D = -([(M v) .] + [v .]^T M)`` (eq. 15 as corrected in ERRATA sec. 1).
 
@@ -116,13 +154,13 @@ def apply_A(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
     """``A(p, R) @ Y`` for Y (*, 6, n): ``[R y + p x (R w); R w]``."""
     lin = R @ Y[..., :3, :]
     ang = R @ Y[..., 3:, :]
-    return torch.cat((lin + torch.linalg.cross(p[..., None, :], ang.mT).mT, ang), dim=-2)
+    return torch.cat((lin + skew(p) @ ang, ang), dim=-2)
 
 
 def apply_A_inv(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
     """``A(p, R)^{-1} @ Y`` for Y (*, 6, n): ``[R^T (y - p x w); R^T w]``."""
     Rt = R.mT
-    lin = Y[..., :3, :] - torch.linalg.cross(p[..., None, :], Y[..., 3:, :].mT).mT
+    lin = Y[..., :3, :] - skew(p) @ Y[..., 3:, :]
     return torch.cat((Rt @ lin, Rt @ Y[..., 3:, :]), dim=-2)
 
 
@@ -133,19 +171,53 @@ def apply_A_invT(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
     """
     lin = R @ F[..., :3, :]
     ang = R @ F[..., 3:, :]
-    return torch.cat((lin, ang + torch.linalg.cross(p[..., None, :], lin.mT).mT), dim=-2)
+    return torch.cat((lin, ang + skew(p) @ lin), dim=-2)
 
 
 def apply_A_T(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
     """``A(p, R)^T @ F`` for wrenches F (*, 6, n): ``[R^T f; R^T (n - p x f)]``."""
     Rt = R.mT
-    ang = F[..., 3:, :] - torch.linalg.cross(p[..., None, :], F[..., :3, :].mT).mT
+    ang = F[..., 3:, :] - skew(p) @ F[..., :3, :]
     return torch.cat((Rt @ F[..., :3, :], Rt @ ang), dim=-2)
 
 
 def vec(fn, R: Tensor, p: Tensor, y: Tensor) -> Tensor:
     """Apply one of the ``apply_*`` maps to vectors y (*, 6) instead of matrices."""
     return fn(R, p, y[..., None])[..., 0]
+
+
+def rot(R: Tensor, x: Tensor) -> Tensor:
+    """``R @ x`` for 3-vectors x (*, 3)."""
+    return (R @ x[..., None])[..., 0]
+
+
+def rot_T(R: Tensor, x: Tensor) -> Tensor:
+    """``R^T @ x`` for 3-vectors x (*, 3)."""
+    return (x[..., None, :] @ R)[..., 0, :]
+
+
+def A_vec(R: Tensor, p: Tensor, x: Tensor) -> Tensor:
+    """``A(p, R) @ x`` for twists x (*, 6): ``[R x + p x (R w); R w]`` (eq. 6)."""
+    lin, ang = rot(R, x[..., :3]), rot(R, x[..., 3:])
+    return torch.cat((lin + cross(p, ang), ang), dim=-1)
+
+
+def A_inv_vec(R: Tensor, p: Tensor, x: Tensor) -> Tensor:
+    """``A(p, R)^{-1} @ x`` for twists x (*, 6): ``[R^T (x - p x w); R^T w]``."""
+    return torch.cat((rot_T(R, x[..., :3] - cross(p, x[..., 3:])), rot_T(R, x[..., 3:])), dim=-1)
+
+
+def A_invT_vec(R: Tensor, p: Tensor, f: Tensor) -> Tensor:
+    """``A(p, R)^{-T} @ f`` for wrenches f (*, 6): ``[R f; p x (R f) + R n]`` (eq. 38)."""
+    lin = rot(R, f[..., :3])
+    return torch.cat((lin, cross(p, lin) + rot(R, f[..., 3:])), dim=-1)
+
+
+def force_cross_vec(f: Tensor, u: Tensor) -> Tensor:
+    """``[f .] u`` for a wrench f and a twist u (*, 6) without the 6x6 matrix (eq. 16)."""
+    fl = f[..., :3]
+    return torch.cat((cross(fl, u[..., 3:]), cross(fl, u[..., :3]) + cross(f[..., 3:], u[..., 3:])),
+                     dim=-1)
 
 
 # --- SO(3) exponential and right Jacobian with small-angle series ---------------------------
@@ -313,16 +385,22 @@ def rotvec_to_quat(q: Tensor) -> Tensor:
     return torch.cat((q * (alpha / 2)[..., None], (1 - u2 * a)[..., None]), dim=-1)
 
 
+def cross(a: Tensor, b: Tensor) -> Tensor:
+    """Cross product of 3-vectors (*, 3) with broadcasting over any leading dimensions."""
+    a, b = torch.broadcast_tensors(a, b)
+    return torch.linalg.cross(a, b)
+
+
 def cross_motion(a: Tensor, b: Tensor) -> Tensor:
     """``[a .] b`` for twists a, b (*, 6) without forming the 6x6 matrix (eq. 8)."""
     wa = a[..., 3:]
-    lin = torch.linalg.cross(wa, b[..., :3]) + torch.linalg.cross(a[..., :3], b[..., 3:])
-    return torch.cat((lin, torch.linalg.cross(wa, b[..., 3:])), dim=-1)
+    lin = cross(wa, b[..., :3]) + cross(a[..., :3], b[..., 3:])
+    return torch.cat((lin, cross(wa, b[..., 3:])), dim=-1)
 
 
 def cross_motion_T(v: Tensor, f: Tensor) -> Tensor:
     """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16)."""
     w = v[..., 3:]
-    lin = -torch.linalg.cross(w, f[..., :3])
-    ang = -torch.linalg.cross(v[..., :3], f[..., :3]) - torch.linalg.cross(w, f[..., 3:])
+    lin = -cross(w, f[..., :3])
+    ang = -cross(v[..., :3], f[..., :3]) - cross(w, f[..., 3:])
     return torch.cat((lin, ang), dim=-1)

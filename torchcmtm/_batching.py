@@ -1,0 +1,53 @@
+"""Evaluation of batched functions in chunks of the flattened batch (CPU cache friendliness).
+
+Large batches are split so that the per-link 6x6 intermediates of one chunk stay a few MB:
+on CPUs this keeps them in cache and avoids page-faulting fresh memory for every op, which
+is faster than one pass over the whole batch; peak memory then scales with the output.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+# per-chunk budget of elements in one (chunk, L, 6, 6) intermediate tensor
+_CHUNK_ELEMENTS = 2**16
+
+_PARAM_DIMS = {"R_off": 3, "p_off": 2, "mass": 1, "com": 2, "inertia": 3}
+
+
+def default_chunk(model) -> int | None:
+    """Samples per chunk: None (no chunking) off the CPU."""
+    if model.device.type != "cpu":
+        return None
+    return max(8, _CHUNK_ELEMENTS // (36 * model.n_links))
+
+
+def in_chunks(fn: Callable, model, inputs: dict[str, Tensor | None], dims: dict[str, int],
+              batch: torch.Size, chunk: int | None):
+    """``fn(model, **inputs)`` evaluated over chunks of the flattened batch ``batch``.
+
+    ``dims`` gives the number of trailing (non-batch) dimensions of each input.  ``fn``
+    returns a tuple (or NamedTuple) of tensors with leading batch dims; the chunks are
+    concatenated and reshaped back to ``batch``.
+    """
+    n = math.prod(batch)
+    if chunk is None or n <= chunk:
+        return fn(model, **inputs)
+    flat = {k: None if x is None else x.expand(batch + x.shape[x.dim() - dims[k]:])
+            .reshape((n,) + x.shape[x.dim() - dims[k]:]) for k, x in inputs.items()}
+    params = model.parameters()
+    batched = {k: v.expand(batch + v.shape[v.dim() - _PARAM_DIMS[k]:])
+               .reshape((n,) + v.shape[v.dim() - _PARAM_DIMS[k]:])
+               for k, v in params.items() if v.dim() > _PARAM_DIMS[k]}
+    outs = []
+    for s in range(0, n, chunk):
+        sl = slice(s, min(s + chunk, n))
+        m = model.replace(**{k: v[sl] for k, v in batched.items()}) if batched else model
+        outs.append(fn(m, **{k: None if x is None else x[sl] for k, x in flat.items()}))
+    parts = [torch.cat(xs, dim=0) for xs in zip(*outs)]
+    parts = [x.reshape(batch + x.shape[1:]) for x in parts]
+    return type(outs[0])(*parts) if hasattr(outs[0], "_fields") else tuple(parts)
