@@ -144,21 +144,27 @@ def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Com
     In the world frame the recursion is a subtree sum: ``M^^w_j = sum_{k in C^(j)} M^w_k``
     and ``D^^w_j = -[mu^_j .] - sum_{k in C^(j)} [nu_k .]^T M^w_k - sum_{k in C(j)} M^^w_k
     [sigma_k .]`` with the momenta ``mu_k = M^w_k nu_k`` (eq. 15 corrected, summed) and the
-    world joint twists ``sigma_k``; level by level from the leaves.
+    world joint twists ``sigma_k``.  Two level-by-level passes from the leaves: the additive
+    inertia and momentum first, then the 6x6 terms that need the composite inertia.
     """
     m, h, Ibar, _, mu, Q = _world_links(model, kin, nu)
-    link_dims = (-1, -2, -3, -2, -3)                             # of m, h, Ibar, mu, Q
-    acc = [to_levels(model, x, d) for x, d in zip((m, h, Ibar, mu, Q), link_dims)]
-    Sx = to_levels(model, motion_cross(sigma), -3)
-    for d in range(model.n_levels - 1, 0, -1):
-        idx = model.level_parent[d]
-        Md = inertia_matrix_from_params(acc[0][d], acc[1][d], acc[2][d])
-        send = (acc[0][d], acc[1][d], acc[2][d], acc[3][d], acc[4][d] + Md @ Sx[d])
-        for part, x, dim in zip(acc, send, link_dims):
-            part[d - 1] = part[d - 1].index_add(dim, idx, x)
-    m, h, Ibar, mu, Qh = (from_levels(model, part, d) for part, d in zip(acc, link_dims))
+    packed = torch.cat((m[..., None], h, Ibar.flatten(-2), mu), dim=-1)     # (*B, L, 19)
+    m, h, Ibar, mu = _subtree_sums(model, packed, None).split((1, 3, 9, 6), dim=-1)
+    m, Ibar = m[..., 0], Ibar.unflatten(-1, (3, 3))
     M = inertia_matrix_from_params(m, h, Ibar)
+    P = (M @ motion_cross(sigma)).flatten(-2)                               # M^_k [sigma_k .]
+    Qh = _subtree_sums(model, Q.flatten(-2), P).unflatten(-1, (6, 6))
     return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - M @ motion_cross(nu))
+
+
+def _subtree_sums(model: Model, x: Tensor, x_up: Tensor | None) -> Tensor:
+    """``y_j = x_j + sum_{k in C(j)} (y_k + x_up_k)`` level by level; x, x_up (*B, L, n)."""
+    parts = to_levels(model, x, -2)
+    ups = None if x_up is None else to_levels(model, x_up, -2)
+    for d in range(model.n_levels - 1, 0, -1):
+        send = parts[d] if ups is None else parts[d] + ups[d]
+        parts[d - 1] = parts[d - 1].index_add(-2, model.level_parent[d], send)
+    return from_levels(model, parts, -2)
 
 
 def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:

@@ -119,29 +119,30 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
     p_rel, v_rel, a_rel = (x.expand(batch + x.shape[-2:]) for x in (p_rel, v_rel, a_rel))
     Rr, pr, vr, ar = (to_levels(model, x, d) for x, d in
                       ((R_rel, -3), (p_rel, -2), (v_rel, -2), (a_rel, -2)))
-    Rs, ps, vs, vds = [], [], [], []
+    Rs, ps, ws = [], [], []  # ws: (*B, n, 2, 6) stacked local (v, vd) of each level
     for d in range(model.n_levels):
         if d == 0:
-            R, p, v = Rr[0], pr[0], vr[0]
+            R, p = Rr[0], pr[0]
             vd = ar[0]
             if base_acc is not None:
                 vd = vd + A_inv_vec(Rr[0], pr[0], base_acc[..., None, :])
+            w = torch.stack(torch.broadcast_tensors(vr[0], vd), dim=-2)
         else:
             idx = model.level_parent[d]
-            Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
-            vp, vdp = vs[-1].index_select(-2, idx), vds[-1].index_select(-2, idx)
+            Rp, pp, wp = (x.index_select(-3, idx) for x in (Rs[-1], ps[-1][..., None], ws[-1]))
             R = Rp @ Rr[d]                                           # eq. 44
-            p = pp + rot(Rp, pr[d])
-            vp_local = A_inv_vec(Rr[d], pr[d], vp)                   # A_j^{i -1} v_i
-            v = vr[d] + vp_local                                     # eq. 46
-            vd = ar[d] + A_inv_vec(Rr[d], pr[d], vdp) + cross_motion(vp_local, vr[d])
+            p = pp[..., 0] + rot(Rp, pr[d])
+            # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
+            wl = A_inv_vec(Rr[d][..., None, :, :], pr[d][..., None, :], wp)
+            v = vr[d] + wl[..., 0, :]
+            vd = ar[d] + wl[..., 1, :] + cross_motion(wl[..., 0, :], vr[d])
+            w = torch.stack((v, vd), dim=-2)
         Rs.append(R)
         ps.append(p)
-        vs.append(v)
-        vds.append(vd)                                               # eq. 48
+        ws.append(w)
+    w = from_levels(model, ws, -3)
     return Kinematics(from_levels(model, Rs, -3), from_levels(model, ps, -2),
-                      from_levels(model, vs, -2), from_levels(model, vds, -2),
-                      R_rel, p_rel, v_rel, a_rel)
+                      w[..., 0, :], w[..., 1, :], R_rel, p_rel, v_rel, a_rel)
 
 
 def forward_kinematics(model: Model, q: Tensor, qd: Tensor | None = None,
