@@ -14,6 +14,14 @@ from .jacobians import (
     velocity_from_qdot,
 )
 from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
+from .layers import (
+    ForwardKinematics,
+    InverseDynamics,
+    InverseDynamicsFunction,
+    ModelModule,
+    TorqueJacobian,
+    inverse_dynamics_ad,
+)
 from .model import Frame, JointType, Model, ModelBuilder
 
 __all__ = [
@@ -37,4 +45,10 @@ __all__ = [
     "coordinate_jet",
     "velocity_from_qdot",
     "check_finite",
+    "ModelModule",
+    "InverseDynamics",
+    "InverseDynamicsFunction",
+    "inverse_dynamics_ad",
+    "ForwardKinematics",
+    "TorqueJacobian",
 ]

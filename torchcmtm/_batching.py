@@ -13,10 +13,11 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .model import _PARAM_DIMS
+
 # per-chunk budget of elements in one (chunk, L, 6, 6) intermediate tensor
 _CHUNK_ELEMENTS = 2**16
 
-_PARAM_DIMS = {"R_off": 3, "p_off": 2, "mass": 1, "com": 2, "inertia": 3}
 
 
 def default_chunk(model) -> int | None:

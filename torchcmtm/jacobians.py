@@ -269,6 +269,8 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     factor uses the 6D motion cross ``[psi .]``.  q (*B, nq), qd, qdd (*B, nv) are the
     library's state (qd = psi, qdd = psidot); qdot, qddot are recovered from them.
     """
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
+    q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
     dofs, J, W1, W2, W3, qdot, qddot = ([] for _ in range(7))
     for i, t in enumerate(model.joint_types):
         if t not in (JointType.SPHERICAL, JointType.FREE):
@@ -341,6 +343,8 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
     revolute and prismatic joints are unchanged.  q, qdot, qddot (*B, nq) -> (*B, nv) twice.
     """
     q, qdot, qddot, _ = as_state(model, q, qdot, qddot)
+    batch = torch.broadcast_shapes(q.shape[:-1], qdot.shape[:-1], qddot.shape[:-1])
+    q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
     qd, qdd = qdot, qddot
     for i, t in enumerate(model.joint_types):
         if t not in (JointType.SPHERICAL, JointType.FREE):

@@ -27,6 +27,7 @@ dimensions ``(*Bm, L, ...)`` (many robots).
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Sequence
@@ -45,6 +46,8 @@ from .spatial import (
     rotvec_to_quat,
     skew,
 )
+
+_PARAM_DIMS = {"R_off": 3, "p_off": 2, "mass": 1, "com": 2, "inertia": 3}
 
 
 class JointType(IntEnum):
@@ -299,6 +302,28 @@ class Model:
         if unknown:
             raise KeyError(f"Model.replace: unknown parameters {sorted(unknown)}; "
                            f"expected some of {sorted(self.parameters())}")
+        for name, t in params.items():
+            k = _PARAM_DIMS[name]
+            trailing = tuple(getattr(self, name).shape[-k:])
+            dtype, device = self.dtype, self.device
+            if not isinstance(t, Tensor) or t.dim() < k or tuple(t.shape[-k:]) != trailing \
+                    or t.dtype != dtype or t.device != device:
+                got = (f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, Tensor)
+                       else type(t).__name__)
+                raise ValueError(f"Model.replace: {name} must be a {dtype} tensor on {device} "
+                                 f"of shape (*Bm, {', '.join(map(str, trailing))}), got {got}")
+        # the structure tables depend on names, parents, types and axes only: share them
+        new = copy.copy(self)
+        new.__dict__.update(params)
+        return new
+
+    def rebuilt(self, **params: Tensor) -> Model:
+        """Like :meth:`replace`, but rebuilds the index tables from this model's tensors.
+
+        Needed where the model's tensors were wrapped by a ``torch.func`` transform and the
+        model is then used below that transform (inside an ``autograd.Function``).
+        """
+        self.replace(**params)  # validates
         return self._remake(lambda name, t: params.get(name, t))
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> Model:
@@ -415,6 +440,15 @@ class Model:
         names, parents, types, axes, Rs, ps, masses, coms, inertias, cont = ([] for _ in
                                                                              range(10))
         lower, upper, vlim, tlim = [], [], [], []
+        neutral = pin.neutral(pin_model)
+
+        def subspace(i):
+            """Motion subspace [lin; ang] of a 1-DoF joint at its neutral configuration."""
+            jm = pin_model.joints[i]
+            jd = jm.createData()
+            jm.calc(jd, neutral)
+            return np.array(jd.S).ravel()
+
         for i in range(1, pin_model.njoints):
             jm = pin_model.joints[i]
             short = jm.shortname()
@@ -427,14 +461,14 @@ class Model:
                 t = JointType.REVOLUTE
                 axis["XYZ".index(short[-1])] = 1.0
             elif short == "JointModelRevoluteUnaligned":
-                t, axis = JointType.REVOLUTE, np.array(jm.extract().axis).ravel()
+                t, axis = JointType.REVOLUTE, subspace(i)[3:]
             elif short == "JointModelRevoluteUnboundedUnaligned":
-                t, axis, is_cont = JointType.REVOLUTE, np.array(jm.extract().axis).ravel(), True
+                t, axis, is_cont = JointType.REVOLUTE, subspace(i)[3:], True
             elif short in ("JointModelPX", "JointModelPY", "JointModelPZ"):
                 t = JointType.PRISMATIC
                 axis["XYZ".index(short[-1])] = 1.0
             elif short == "JointModelPrismaticUnaligned":
-                t, axis = JointType.PRISMATIC, np.array(jm.extract().axis).ravel()
+                t, axis = JointType.PRISMATIC, subspace(i)[:3]
             elif short == "JointModelSpherical":
                 t = JointType.SPHERICAL
             elif short == "JointModelFreeFlyer":
@@ -611,6 +645,7 @@ class ModelBuilder:
         self._tlim += [effort_limit if effort_limit else math.inf] * nv
         eye = torch.eye(3, dtype=torch.float64)
         self._placement[child] = (idx, eye, torch.zeros(3, dtype=torch.float64))
+        self._frames[child] = Frame(child, idx, eye, torch.zeros(3, dtype=torch.float64))
 
     def add_frame(self, name: str, link: str, p=(0, 0, 0), R=None) -> None:
         """Add a named frame on ``link`` (or on a merged fixed link) at ``(R, p)``."""

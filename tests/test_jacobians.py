@@ -1,0 +1,407 @@
+"""Analytical Jacobians (Sec. IV, Apps. B-D) against independent references.
+
+References:
+
+* tangent coordinates: ``jacfwd`` of the library's forward kinematics / inverse dynamics
+  under group perturbations ``q (+) d theta`` (revolute/prismatic add; spherical
+  ``log(exp(q) exp(d))``; free ``[p + R d_lin, log(R exp(d_ang))]``), velocities and
+  accelerations added, and Pinocchio's ``computeRNEADerivatives``;
+* ``coords="q"``: ``jacfwd`` of the same functions of the user's ``(q, qdot, qddot)``, with
+  ``(psi, psidot)`` built here from ``R(t) = exp(q + qdot t + qddot t^2 / 2)`` by ``jacfwd`` in
+  t (no use of the library's right Jacobian or jet code).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import robots as rb
+import torch
+from torch.func import jacfwd
+
+from torchcmtm import (
+    JointType,
+    forward_kinematics,
+    inverse_dynamics,
+    joint_wrench_jacobian,
+    link_force_jacobian,
+    link_motion_jacobian,
+    torque_jacobian,
+    velocity_from_qdot,
+)
+from torchcmtm.spatial import so3_exp, so3_log
+
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")
+
+F64 = torch.float64
+GRAVITY = (0.4, -0.3, -9.81)  # tilted, so that every axis sees it
+FAMILIES = ("motion", "force", "wrench", "torque")
+JAC_TREES = ["serial_revolute", "serial_prismatic", "serial_spherical", "branched_mixed",
+             "floating_serial", "floating_branched"]
+
+
+def close(a, b, tol: float) -> None:
+    err = rb.rel_err(a, b)
+    assert err <= tol, f"relative error {err:.3e} > {tol:.1e}"
+
+
+def wrenches(model, seed: int, batch=()) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return 10 * torch.randn(batch + (model.n_links, 6), generator=g, dtype=F64)
+
+
+def vee(W: torch.Tensor) -> torch.Tensor:
+    return torch.stack((W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]), dim=-1)
+
+
+# --- the functions being differentiated ----------------------------------------------------
+
+
+def family_function(model, family, q0, gravity, f_ext):
+    """``fn(q, qd, qdd)`` of one family; poses as the error w.r.t. the pose at ``q0``."""
+    if family == "motion":
+        k0 = forward_kinematics(model, q0)
+
+        def fn(q, qd, qdd):
+            if gravity is None:
+                k = forward_kinematics(model, q, qd, qdd)
+            else:
+                k = inverse_dynamics(model, q, qd, qdd, gravity=gravity).kin
+            dp = (k0.R.mT @ (k.p - k0.p)[..., None])[..., 0]
+            return torch.cat((dp, so3_log(k0.R.mT @ k.R), k.v, k.vd), dim=-1)  # (L, 18)
+    else:
+        field = {"force": "f_link", "wrench": "f_joint", "torque": "tau"}[family]
+
+        def fn(q, qd, qdd):
+            return getattr(inverse_dynamics(model, q, qd, qdd, gravity=gravity, f_ext=f_ext),
+                           field)
+    return fn
+
+
+def library_jacobian(model, family, q, qd, qdd, gravity, f_ext, **kw):
+    if family == "motion":
+        return link_motion_jacobian(model, q, qd, qdd, gravity=gravity, **kw)
+    if family == "force":
+        return link_force_jacobian(model, q, qd, qdd, gravity=gravity, **kw)
+    if family == "wrench":
+        return joint_wrench_jacobian(model, q, qd, qdd, gravity=gravity, f_ext=f_ext, **kw)
+    return torque_jacobian(model, q, qd, qdd, gravity=gravity, f_ext=f_ext, **kw)
+
+
+def integrate(model, q, d):
+    """``q (+) d``: the group update whose derivative at d = 0 is the tangent variation."""
+    parts = []
+    for i, t in enumerate(model.joint_types):
+        s = slice(model.v_start[i], model.v_start[i] + model.link_nv[i])
+        qi, di = q[..., s], d[..., s]
+        if t == JointType.SPHERICAL:
+            parts.append(so3_log(so3_exp(qi) @ so3_exp(di)))
+        elif t == JointType.FREE:
+            R = so3_exp(qi[..., 3:])
+            parts.append(qi[..., :3] + (R @ di[..., :3, None])[..., 0])
+            parts.append(so3_log(R @ so3_exp(di[..., 3:])))
+        else:
+            parts.append(qi + di)
+    return torch.cat(parts, dim=-1)
+
+
+def tangent_reference(model, fn, q, qd, qdd):
+    """``jacfwd`` of fn w.r.t. (d theta, d psi, d psidot) at 0."""
+    nv = model.nv
+
+    def g(chi):
+        return fn(integrate(model, q, chi[:nv]), qd + chi[nv:2 * nv], qdd + chi[2 * nv:])
+
+    J = jacfwd(g)(torch.zeros(3 * nv, dtype=F64))
+    return J[..., :nv], J[..., nv:2 * nv], J[..., 2 * nv:]
+
+
+def body_rates(model, q, qdot, qddot):
+    """``(psi, psidot)`` of the coordinate trajectory q + qdot t + qddot t^2 / 2.
+
+    Spherical: psi = vee(R^T dR/dt) with R(t) = exp(r(t)); free root: [R^T dp/dt; same];
+    psidot = d psi / dt.  All time derivatives by ``jacfwd`` in t.
+    """
+    def q_of(t):
+        return q + qdot * t + qddot * t**2 / 2
+
+    def psi_of(t):
+        parts = []
+        for i, jt in enumerate(model.joint_types):
+            s = slice(model.v_start[i], model.v_start[i] + model.link_nv[i])
+            if jt in (JointType.REVOLUTE, JointType.PRISMATIC):
+                parts.append(jacfwd(lambda u, s=s: q_of(u)[s])(t))
+                continue
+
+            def R_of(u, s=s):
+                return so3_exp(q_of(u)[s][-3:])
+
+            R, Rd = R_of(t), jacfwd(R_of)(t)
+            if jt == JointType.FREE:
+                pd = jacfwd(lambda u, s=s: q_of(u)[s][:3])(t)
+                parts.append(R.mT @ pd)
+            parts.append(vee(R.mT @ Rd))
+        return torch.cat(parts)
+
+    t0 = torch.zeros((), dtype=F64)
+    return psi_of(t0), jacfwd(psi_of)(t0)
+
+
+def q_reference(model, fn, q, qdot, qddot):
+    """``jacfwd`` of fn(q, psi(q, qdot, qddot), psidot(...)) w.r.t. (q, qdot, qddot)."""
+    def g(q, qdot, qddot):
+        return fn(q, *body_rates(model, q, qdot, qddot))
+
+    return jacfwd(g, argnums=(0, 1, 2))(q, qdot, qddot)
+
+
+def check_family(model, family, q, qd, qdd, gravity, f_ext, tol=1e-12):
+    ref = tangent_reference(model, family_function(model, family, q, gravity, f_ext), q, qd,
+                            qdd)
+    got = library_jacobian(model, family, q, qd, qdd, gravity, f_ext)
+    for a, b in zip(got, ref):
+        assert a.shape == b.shape
+        assert torch.isfinite(a).all()
+        close(a, b, tol)
+    return got
+
+
+# --- tangent coordinates against jacfwd ------------------------------------------------------
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("name", JAC_TREES)
+def test_tangent_jacobians_equal_jacfwd(name, family):
+    _, _, model = rb.tree(name, seed=1)
+    q, qd, qdd = rb.random_state(model, 2)
+    gravity = None if family == "motion" else GRAVITY
+    check_family(model, family, q, qd, qdd, gravity, wrenches(model, 3))
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_tangent_jacobians_builder_model_with_gravity_on_motion(family):
+    """ModelBuilder trees (fixed joints merged), link motion with gravity as well."""
+    model, _, _ = rb.tree("floating_branched", seed=4)
+    q, qd, qdd = rb.random_state(model, 5)
+    check_family(model, family, q, qd, qdd, GRAVITY, wrenches(model, 6))
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_tangent_jacobians_non_depth_first_tree(family):
+    types = ["spherical", "revolute", "prismatic", "spherical", "revolute", "spherical"]
+    spec = rb.random_spec(types, [-1, 0, 0, 1, 2, 1], seed=7, floating=True, dfs=False)
+    model = rb.build_torch(spec)
+    q, qd, qdd = rb.random_state(model, 8)
+    check_family(model, family, q, qd, qdd, GRAVITY, wrenches(model, 9))
+
+
+@pytest.mark.parametrize("family", ["wrench", "torque"])
+def test_f_ext_changes_the_jacobian(family):
+    _, _, model = rb.tree("floating_branched", seed=10)
+    q, qd, qdd = rb.random_state(model, 11)
+    with_f = check_family(model, family, q, qd, qdd, GRAVITY, wrenches(model, 12))
+    without = check_family(model, family, q, qd, qdd, GRAVITY, None)
+    assert rb.rel_err(with_f.dq, without.dq) > 1e-2
+    close(with_f.dqd, without.dqd, 1e-14)  # f_ext is constant: only d/dtheta sees it
+    close(with_f.dqdd, without.dqdd, 1e-14)
+
+
+# --- against Pinocchio ------------------------------------------------------------------------
+
+
+def check_pinocchio(model, pm, q, qd, qdd, f_ext, tol=1e-12):
+    J = torque_jacobian(model, q, qd, qdd, f_ext=f_ext)
+    dq, dv, M = rb.pin_rnea_derivatives(pm, model, q, qd, qdd, f_ext)
+    close(J.dq, dq, tol)
+    close(J.dqd, dv, tol)
+    close(J.dqdd, M, tol)
+
+
+@pytest.mark.parametrize("with_fext", [False, True], ids=["no_fext", "fext"])
+@pytest.mark.parametrize("name", list(rb.ROBOT_FILES))
+def test_torque_jacobian_matches_pinocchio_rnea_derivatives(name, with_fext):
+    model, pm = rb.torch_model(name), rb.cached_pin_model(name)
+    for seed in range(2):
+        q, qd, qdd = rb.random_state(model, seed)
+        check_pinocchio(model, pm, q, qd, qdd, wrenches(model, 13 + seed) if with_fext else None)
+
+
+@pytest.mark.parametrize("name", ["serial_spherical", "branched_mixed", "floating_branched"])
+def test_torque_jacobian_matches_pinocchio_on_spherical_trees(name):
+    for seed in range(2):
+        built, pm, converted = rb.tree(name, seed=20 + seed)
+        for model in (built, converted):
+            q, qd, qdd = rb.random_state(model, 30 + seed)
+            check_pinocchio(model, pm, q, qd, qdd, wrenches(model, 40 + seed))
+
+
+def test_mass_matrix_block_is_symmetric_positive_definite():
+    for name in ("talos_reduced", "panda"):
+        model, pm = rb.torch_model(name), rb.cached_pin_model(name)
+        q, qd, qdd = rb.random_state(model, 50)
+        M = torque_jacobian(model, q, qd, qdd).dqdd
+        close(M, M.mT, 1e-15)
+        assert float(torch.linalg.eigvalsh(M).min()) > 0
+        data = pm.createData()
+        Mp = pin.crba(pm, data, rb.pin_config(model, q))
+        close(M, np.triu(Mp) + np.triu(Mp, 1).T, 1e-13)
+        if not model.has_free_root:  # all-1-DoF joints: q coordinates are the tangent ones
+            close(torque_jacobian(model, q, qd, qdd, coords="q").dqdd, M, 0)
+
+
+# --- coords="q" ---------------------------------------------------------------------------------
+
+
+def test_body_rates_reference_equals_velocity_from_qdot():
+    _, _, model = rb.tree("floating_branched", seed=60)
+    q, qdot, qddot = rb.random_state(model, 61)
+    psi, psid = body_rates(model, q, qdot, qddot)
+    qd, qdd = velocity_from_qdot(model, q, qdot, qddot)
+    close(qd, psi, 1e-14)
+    close(qdd, psid, 1e-14)
+
+
+Q_CASES = [(name, family) for name in ("serial_spherical", "floating_branched")
+           for family in FAMILIES] + [("serial_revolute", "torque")]
+
+
+@pytest.mark.parametrize(("name", "family"), Q_CASES)
+def test_q_coordinate_jacobians_equal_jacfwd(name, family):
+    _, _, model = rb.tree(name, seed=62)
+    q, qdot, qddot = rb.random_state(model, 63)
+    qd, qdd = body_rates(model, q, qdot, qddot)
+    f = wrenches(model, 64)
+    gravity = None if family == "motion" else GRAVITY
+    fn = family_function(model, family, q, gravity, f)
+    ref = q_reference(model, fn, q, qdot, qddot)
+    got = library_jacobian(model, family, q, qd, qdd, gravity, f, coords="q")
+    for a, b in zip(got, ref):
+        assert torch.isfinite(a).all()
+        close(a, b, 1e-12)
+    if name != "serial_revolute":  # the coordinate change matters
+        tan = library_jacobian(model, family, q, qd, qdd, gravity, f)
+        assert rb.rel_err(tan.dq, got.dq) > 1e-3
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9], ids=["zero", "1e-9"])
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_spherical_joints_at_identity(angle, coords):
+    """Angle-axis joints at (or within 1e-9 of) the identity: finite, equal to the reference."""
+    spec = rb.random_spec(["spherical", "revolute", "spherical", "spherical"], [-1, 0, 1, 1],
+                          seed=65)
+    model = rb.build_torch(spec)
+    q, qdot, qddot = rb.random_state(model, 66)
+    q = q.clone()
+    for i, t in enumerate(model.joint_types):
+        if t == JointType.SPHERICAL:
+            s = slice(model.v_start[i], model.v_start[i] + 3)
+            q[s] = q[s] / torch.linalg.norm(q[s]) * angle
+    f = wrenches(model, 67)
+    for family in ("motion", "torque"):
+        fn = family_function(model, family, q, GRAVITY, f)
+        if coords == "q":
+            qd, qdd = body_rates(model, q, qdot, qddot)
+            ref = q_reference(model, fn, q, qdot, qddot)
+        else:
+            qd, qdd = qdot, qddot
+            ref = tangent_reference(model, fn, q, qd, qdd)
+        got = library_jacobian(model, family, q, qd, qdd, GRAVITY, f, coords=coords)
+        for a, b in zip(got, ref):
+            assert torch.isfinite(a).all()
+            close(a, b, 1e-12)
+
+
+# --- row / link selections -----------------------------------------------------------------
+
+
+def test_torque_rows_equal_rows_of_the_full_jacobian():
+    _, _, model = rb.tree("floating_branched", seed=70)
+    q, qd, qdd = rb.random_state(model, 71)
+    f = wrenches(model, 72)
+    for coords in ("tangent", "q"):
+        full = torque_jacobian(model, q, qd, qdd, coords=coords, f_ext=f)
+        for rows in ("root_joint", [3], [model.joint_names[-1], 0, 4]):
+            sel = [rows] if isinstance(rows, (int, str)) else rows
+            dofs = [d for j in sel for d in model.joint_dofs(j)]
+            got = torque_jacobian(model, q, qd, qdd, coords=coords, rows=rows, f_ext=f)
+            for a, b in zip(got, full):
+                assert a.shape == (len(dofs), model.nv)
+                close(a, b[dofs], 1e-15)
+
+
+@pytest.mark.parametrize("family", ["motion", "force", "wrench"])
+def test_link_selection_equals_slices_of_the_full_jacobian(family):
+    _, _, model = rb.tree("branched_mixed", seed=73)
+    q, qd, qdd = rb.random_state(model, 74)
+    f = wrenches(model, 75)
+    full = library_jacobian(model, family, q, qd, qdd, GRAVITY, f)
+    names = model.link_names
+    for links, idx in ((2, [2]), (names[3], [3]), ([names[-1], 0, 4], [model.n_links - 1, 0, 4]),
+                       (model.joint_names[1], [1])):
+        got = library_jacobian(model, family, q, qd, qdd, GRAVITY, f, links=links)
+        for a, b in zip(got, full):
+            close(a, b[idx], 1e-15)
+
+
+def test_selection_errors():
+    model = rb.torch_model("ur5")
+    q = torch.zeros(6, dtype=F64)
+    with pytest.raises(IndexError, match="out of range"):
+        link_motion_jacobian(model, q, links=[6])
+    with pytest.raises(KeyError, match="'nope'"):
+        link_force_jacobian(model, q, links="nope")
+    with pytest.raises(KeyError, match="'nope'"):
+        torque_jacobian(model, q, rows=["nope"])
+    with pytest.raises(ValueError, match="coords"):
+        torque_jacobian(model, q, coords="angle")
+    with pytest.raises(ValueError, match=r"\bq must"):
+        joint_wrench_jacobian(model, q[:5])
+    with pytest.raises(TypeError, match=r"\bq has dtype"):
+        torque_jacobian(model, q.float())
+
+
+# --- batching and dtypes -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("family", "coords", "batch"),
+                         [("motion", "tangent", (3,)), ("force", "q", (3,)),
+                          ("wrench", "tangent", (2, 2)), ("torque", "q", (2, 2)),
+                          ("torque", "tangent", (3,))])
+def test_batch_shapes_equal_looping(family, coords, batch):
+    _, _, model = rb.tree("floating_branched", seed=80)
+    q, qd, qdd = rb.random_state(model, 81, batch=batch)
+    f = wrenches(model, 82, batch)
+    got = library_jacobian(model, family, q, qd, qdd, GRAVITY, f, coords=coords)
+    n = int(np.prod(batch))
+    flat = [x.reshape((n,) + x.shape[len(batch):]) for x in (q, qd, qdd, f)]
+    for k in range(n):
+        one = library_jacobian(model, family, *(x[k] for x in flat[:3]), GRAVITY, flat[3][k],
+                               coords=coords)
+        for a, b in zip(got, one):
+            assert a.shape == batch + b.shape
+            close(a.reshape((n,) + a.shape[len(batch):])[k], b, 1e-15)
+
+
+def test_float32_agrees_with_float64():
+    """float32 torque Jacobian within 1e-4 relative (to max(1, norm)) of float64."""
+    model = rb.torch_model("solo12")
+    m32 = model.to(torch.float32)
+    q, qd, qdd = rb.random_state(model, 83)
+    J64 = torque_jacobian(model, q, qd, qdd)
+    J32 = torque_jacobian(m32, q.float(), qd.float(), qdd.float())
+    for a, b in zip(J32, J64):
+        assert a.dtype == torch.float32
+        close(a, b, 1e-4)
+
+
+def test_inputs_are_not_mutated():
+    _, _, model = rb.tree("floating_branched", seed=84)
+    q, qd, qdd = rb.random_state(model, 85)
+    f = wrenches(model, 86)
+    copies = [x.clone() for x in (q, qd, qdd, f)]
+    for family in FAMILIES:
+        for coords in ("tangent", "q"):
+            library_jacobian(model, family, q, qd, qdd, GRAVITY, f, coords=coords)
+    for x, c in zip((q, qd, qdd, f), copies):
+        assert torch.equal(x, c)

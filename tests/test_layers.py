@@ -1,0 +1,341 @@
+"""Tests for :mod:`torchcmtm.layers`: modules, the analytical-backward Function, torch.func."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+from torch.func import functional_call, jacfwd, jacrev, vmap
+
+import torchcmtm as tc
+from torchcmtm.layers import (
+    ForwardKinematics,
+    InverseDynamics,
+    ModelModule,
+    TorqueJacobian,
+    inverse_dynamics_ad,
+)
+from torchcmtm.spatial import so3_exp
+
+F64 = torch.float64
+COORDS = ("tangent", "q")
+
+
+# --------------------------------------------------------------------------- models and states
+
+
+def _build(specs, floating: bool, seed: int) -> tc.Model:
+    """A ModelBuilder tree with random offsets and positive definite inertias."""
+    g = torch.Generator().manual_seed(seed)
+
+    def rnd(*shape):
+        return torch.randn(*shape, generator=g, dtype=F64)
+
+    def body():
+        A = rnd(3, 3)
+        return dict(mass=1.0 + float(rnd(()).abs()), com=0.1 * rnd(3),
+                    inertia=0.1 * A @ A.T + 0.05 * torch.eye(3, dtype=F64))
+
+    b = tc.ModelBuilder()
+    b.add_root("base", floating=floating, **body())
+    for name, parent, child, kind in specs:
+        b.add_joint(name, parent, child, kind, axis=rnd(3), p=0.3 * rnd(3), R=so3_exp(rnd(3)),
+                    **body())
+    b.add_frame("tool", specs[-1][2], p=(0.1, 0.0, 0.05))
+    return b.build()
+
+
+# free root, then revolute, spherical, prismatic joints on two branches: nv = 15
+TREE = _build([("j1", "base", "l1", "revolute"), ("j2", "l1", "l2", "spherical"),
+               ("j3", "base", "l3", "prismatic"), ("j4", "l3", "l4", "spherical"),
+               ("j5", "l2", "l5", "revolute")], floating=True, seed=0)
+CHAIN = _build([(f"s{i}", "base" if i == 0 else f"c{i - 1}", f"c{i}", "spherical")
+                for i in range(5)], floating=False, seed=1)
+MODELS = {"tree": TREE, "chain": CHAIN}
+
+
+def randn(*shape: int, seed: int = 0) -> torch.Tensor:
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=F64)
+
+
+def state(model: tc.Model, batch=(), seed: int = 0, requires_grad: bool = False):
+    g = torch.Generator().manual_seed(seed)
+    return tuple(torch.randn(batch + (model.nv,), generator=g, dtype=F64)
+                 .requires_grad_(requires_grad) for _ in range(3))
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach(), b.detach()
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1.0))
+
+
+def grads(module, inputs, extra=(), cotangent_seed: int = 1):
+    """Gradients of a random linear functional of the outputs w.r.t. inputs (and ``extra``)."""
+    out = module(*inputs)
+    out = out if isinstance(out, tuple) else (out,)
+    g = torch.Generator().manual_seed(cotangent_seed)
+    loss = sum((torch.randn(o.shape, generator=g, dtype=F64).to(o) * o).sum() for o in out)
+    return torch.autograd.grad(loss, [x for x in inputs if x.requires_grad] + list(extra))
+
+
+# --------------------------------------------------------------------------- values
+
+
+@pytest.mark.parametrize("coords", COORDS)
+def test_inverse_dynamics_module_equals_functional(coords):
+    q, qd, qdd = state(TREE, (3,))
+    f_ext = randn(3, TREE.n_links, 6)
+    v, a = (qd, qdd) if coords == "tangent" else tc.velocity_from_qdot(TREE, q, qd, qdd)
+    ref = tc.inverse_dynamics(TREE, q, v, a, f_ext=f_ext)
+    for analytical in (True, False):
+        tau, f = InverseDynamics(TREE, coords=coords, analytical_grad=analytical,
+                                 return_wrenches=True)(q, qd, qdd, f_ext)
+        assert torch.equal(tau, ref.tau) and torch.equal(f, ref.f_joint)
+        tau = InverseDynamics(TREE, coords=coords, analytical_grad=analytical)(q, qd, qdd, f_ext)
+        assert torch.equal(tau, ref.tau)
+
+
+def test_kinematics_and_jacobian_modules_equal_functional():
+    q, qd, qdd = state(TREE, (2,))
+    kin = tc.forward_kinematics(TREE, q, qd, qdd)
+    assert all(torch.equal(a, b) for a, b in zip(ForwardKinematics(TREE)(q, qd, qdd), kin))
+    fm = ForwardKinematics(TREE, ["tool"])
+    ref = tc.frame_motion(TREE, kin, ["tool"])
+    assert all(torch.equal(a, b) for a, b in zip(fm(q, qd, qdd), ref))
+    assert torch.equal(fm.position(q), ref.p)
+    J = TorqueJacobian(TREE, rows=["j2", "j5"])(q, qd, qdd)
+    ref = tc.torque_jacobian(TREE, q, qd, qdd, rows=["j2", "j5"])
+    assert all(torch.equal(a, b) for a, b in zip(J, ref))
+
+
+def test_torque_jacobian_module_q_coords_is_the_jacobian_of_the_q_layer():
+    q, qd, qdd = state(TREE, seed=3)
+    J = TorqueJacobian(TREE, coords="q")(q, qd, qdd)
+    ref = jacrev(InverseDynamics(TREE, coords="q", analytical_grad=False), argnums=(0, 1, 2))(
+        q, qd, qdd)
+    assert max(rel(a, b) for a, b in zip(J, ref)) < 1e-12
+
+
+# --------------------------------------------------------------------------- gradients
+
+
+@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("coords", COORDS)
+def test_gradcheck(name, coords):
+    model = MODELS[name]
+    x = state(model, seed=4, requires_grad=True)
+    assert gradcheck(lambda *s: inverse_dynamics_ad(model, *s, coords=coords), x)
+
+
+def test_gradcheck_wrenches_parameters_fext_gravity():
+    """Every input of the Function at once: state, gravity, f_ext and all model parameters."""
+    q, qd, qdd = state(TREE, seed=5, requires_grad=True)
+    f_ext = randn(TREE.n_links, 6).requires_grad_()
+    gravity = torch.tensor([0.3, -0.2, -9.8], dtype=F64, requires_grad=True)
+    params = [t.detach().clone().requires_grad_() for t in TREE.parameters().values()]
+
+    def fn(q, qd, qdd, gravity, f_ext, *p):
+        model = TREE.replace(**dict(zip(TREE.parameters(), p)))
+        return inverse_dynamics_ad(model, q, qd, qdd, gravity, f_ext, coords="q",
+                                   return_wrenches=True)
+
+    assert gradcheck(fn, (q, qd, qdd, gravity, f_ext, *params), fast_mode=True)
+
+
+@pytest.mark.parametrize("name", MODELS)
+@pytest.mark.parametrize("coords", COORDS)
+@pytest.mark.parametrize("wrenches", [False, True])
+def test_analytical_backward_equals_autograd(name, coords, wrenches):
+    model = MODELS[name]
+    x = state(model, (4,), seed=6, requires_grad=True)
+    out = InverseDynamics(model, coords=coords)(*x)
+    assert type(out.grad_fn).__name__ == "InverseDynamicsFunctionBackward"
+    ga, gp = (grads(InverseDynamics(model, coords=coords, return_wrenches=wrenches,
+                                    analytical_grad=analytical), x) for analytical in (True, False))
+    assert max(rel(a, b) for a, b in zip(ga, gp)) < 1e-12
+
+
+@pytest.mark.parametrize("coords", COORDS)
+def test_broadcast_batches_get_input_shaped_gradients(coords):
+    q = randn(4, 1, TREE.nv, seed=1).requires_grad_()
+    qd = randn(3, TREE.nv, seed=2).requires_grad_()
+    qdd = randn(TREE.nv, seed=3).requires_grad_()
+    ga, gp = (grads(InverseDynamics(TREE, coords=coords, analytical_grad=a), (q, qd, qdd))
+              for a in (True, False))
+    assert [g.shape for g in ga] == [q.shape, qd.shape, qdd.shape]
+    assert max(rel(a, b) for a, b in zip(ga, gp)) < 1e-12
+
+
+def test_batched_model_parameters():
+    """Two robots (batched masses) at one state: gradients reduce to the inputs' shapes."""
+    robot = ModelModule(TREE.replace(mass=TREE.mass * torch.tensor([[1.0], [2.0]], dtype=F64)),
+                        learnable=("mass",))
+    x = state(TREE, seed=16, requires_grad=True)
+    ga, gp = (grads(InverseDynamics(robot, analytical_grad=a), x, [robot.mass])
+              for a in (True, False))
+    assert [g.shape for g in ga] == [x[0].shape] * 3 + [robot.mass.shape]
+    assert max(rel(a, b) for a, b in zip(ga, gp)) < 1e-12
+
+
+def test_learnable_parameters_and_fext_gradients_equal_autograd():
+    robot = ModelModule(TREE, learnable=("mass", "com", "inertia", "p_off", "R_off"))
+    assert {n for n, _ in robot.named_parameters()} == set(TREE.parameters())
+    q, qd, qdd = state(TREE, (4,), seed=7)
+    f_ext = randn(4, TREE.n_links, 6).requires_grad_()
+    results = []
+    for analytical in (True, False):
+        robot.zero_grad()
+        layer = InverseDynamics(robot, return_wrenches=True, analytical_grad=analytical)
+        tau, f = layer(q, qd, qdd, f_ext)
+        (tau.square().sum() + f.square().sum()).backward()
+        results.append([p.grad.clone() for p in robot.parameters()] + [f_ext.grad.clone()])
+        f_ext.grad = None
+    names = [n for n, _ in robot.named_parameters()]
+    assert results[0][names.index("mass")].abs().min() > 0  # every mass gets a gradient
+    assert max(rel(a, b) for a, b in zip(*results)) < 1e-12
+
+
+def test_double_backward_hessian_equals_autograd():
+    q, qd, qdd = state(CHAIN, seed=8)
+    v = randn(CHAIN.nv)
+
+    def hessian(analytical):
+        layer = InverseDynamics(CHAIN, analytical_grad=analytical)
+        H = jacrev(jacrev(lambda x: layer(x, qd, qdd).square().sum()))(q)
+        x = q.clone().requires_grad_()
+        g, = torch.autograd.grad(layer(x, qd, qdd).square().sum(), x, create_graph=True)
+        Hv, = torch.autograd.grad(g @ v, x)
+        return H, Hv
+
+    (H, Hv), (H_ref, Hv_ref) = hessian(True), hessian(False)
+    assert rel(H, H_ref) < 1e-12 and rel(Hv, Hv_ref) < 1e-12 and rel(H @ v, Hv_ref) < 1e-12
+
+
+# --------------------------------------------------------------------------- torch.func
+
+
+@pytest.mark.parametrize("coords", COORDS)
+def test_vmap_and_jacrev(coords):
+    q, qd, qdd = state(TREE, (3,), seed=9)
+    layer = InverseDynamics(TREE, coords=coords)
+    plain = InverseDynamics(TREE, coords=coords, analytical_grad=False)
+    assert rel(vmap(layer)(q, qd, qdd), layer(q, qd, qdd)) < 1e-14
+    jac = vmap(jacrev(layer, argnums=(0, 1, 2)))(q, qd, qdd)
+    ref = vmap(jacrev(plain, argnums=(0, 1, 2)))(q, qd, qdd)
+    assert max(rel(a, b) for a, b in zip(jac, ref)) < 1e-12
+    one = jacrev(layer, argnums=(0, 1, 2))(q[0], qd[0], qdd[0])
+    assert max(rel(a, b[0]) for a, b in zip(one, ref)) < 1e-12
+    with pytest.raises(NotImplementedError, match="jvp"):
+        jacfwd(layer)(q[0], qd[0], qdd[0])
+    assert rel(jacfwd(plain)(q[0], qd[0], qdd[0]), ref[0][0]) < 1e-12
+
+
+def test_func_grad_over_parameters_and_vmap_over_masses():
+    robot = ModelModule(TREE, learnable=("mass", "com"))
+    q, qd, qdd = state(TREE, (2,), seed=10)
+    layers = [InverseDynamics(robot, analytical_grad=a) for a in (True, False)]
+    params = dict(layers[0].named_parameters())
+
+    def loss(layer):
+        return lambda p: functional_call(layer, p, (q, qd, qdd)).square().sum()
+
+    ga, gp = (torch.func.grad(loss(layer))(params) for layer in layers)
+    assert max(rel(ga[k], gp[k]) for k in params) < 1e-12
+    masses = robot.mass.detach() * torch.linspace(0.5, 2.0, 3, dtype=F64)[:, None]
+
+    def tau_sum(layer):
+        return lambda m: functional_call(layer, {"robot.mass": m}, (q, qd, qdd)).sum()
+
+    ga, gp = (vmap(torch.func.grad(tau_sum(layer)))(masses) for layer in layers)
+    assert ga.shape == masses.shape and rel(ga, gp) < 1e-12
+
+
+# --------------------------------------------------------------------------- module plumbing
+
+
+def test_float32_matches_float64():
+    layer = InverseDynamics(ModelModule(TREE, learnable=("mass",)))
+    layer32 = copy.deepcopy(layer).to(torch.float32)
+    assert all(t.dtype == torch.float32 for t in layer32.state_dict().values())
+    assert layer32.robot.model().dtype == torch.float32
+    x = state(TREE, (4,), seed=11, requires_grad=True)
+    x32 = tuple(t.detach().float().requires_grad_() for t in x)
+    assert rel(layer32(*x32).double(), layer(*x)) < 2e-6  # observed 2e-7
+    g64, g32 = grads(layer, x), grads(layer32, x32)
+    assert max(rel(a.double(), b) for a, b in zip(g32, g64)) < 2e-5  # observed 2e-6
+
+
+def test_state_dict_round_trip():
+    layer = InverseDynamics(ModelModule(TREE, learnable=("mass",)), gravity=(0.0, 0.0, -1.0))
+    with torch.no_grad():
+        layer.robot.mass.mul_(1.5)
+        layer.robot.p_off.add_(0.1)
+        layer.gravity.copy_(torch.tensor([0.5, 0.0, -9.0]))
+    sd = layer.state_dict()
+    assert {"robot.mass", "robot.p_off", "robot.axis", "robot.frame_R", "gravity"} <= set(sd)
+    fresh = InverseDynamics(ModelModule(TREE, learnable=("mass",)))
+    x = state(TREE, (2,), seed=12)
+    assert not torch.allclose(fresh(*x), layer(*x))
+    fresh.load_state_dict(sd)
+    assert torch.equal(fresh(*x), layer(*x))
+
+
+def test_inputs_and_model_not_mutated():
+    model = copy.deepcopy(TREE)
+    before = {k: v.clone() for k, v in model.parameters().items()}
+    robot = ModelModule(model, learnable=("mass", "p_off"))
+    x = state(TREE, (2,), seed=13, requires_grad=True)
+    f_ext = randn(2, TREE.n_links, 6)
+    copies = [t.detach().clone() for t in (*x, f_ext)]
+    for coords in COORDS:
+        layer = InverseDynamics(robot, coords=coords, return_wrenches=True)
+        tau, f = layer(*x, f_ext)
+        (tau.sum() + f.sum()).backward()
+    torch.optim.SGD(robot.parameters(), lr=0.1).step()
+    assert all(torch.equal(a, b) for a, b in zip((*x, f_ext), copies))
+    assert all(torch.equal(model.parameters()[k], v) for k, v in before.items())
+    assert not torch.equal(robot.mass, before["mass"])
+
+
+def test_forward_kinematics_position_gradcheck():
+    fk = ForwardKinematics(TREE, "tool")
+    q = state(TREE, seed=14, requires_grad=True)[0]
+    assert gradcheck(fk.position, (q,))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="coords"):
+        InverseDynamics(TREE, coords="euler")
+    with pytest.raises(ValueError, match="coords"):
+        TorqueJacobian(TREE, coords="euler")
+    with pytest.raises(ValueError, match="coords"):
+        inverse_dynamics_ad(TREE, torch.zeros(TREE.nq, dtype=F64), coords="euler")
+    with pytest.raises(ValueError, match="learnable"):
+        ModelModule(TREE, learnable=("masses",))
+    with pytest.raises(TypeError, match="model"):
+        InverseDynamics("panda.urdf")
+    with pytest.raises(KeyError, match="frames"):
+        ForwardKinematics(TREE, ["nope"])
+    with pytest.raises(TypeError, match="dtype"):
+        InverseDynamics(TREE)(torch.zeros(TREE.nq, dtype=torch.float32))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_to_cuda_matches_cpu():
+    layer = InverseDynamics(TREE, return_wrenches=True)
+    x = state(TREE, (4,), seed=17, requires_grad=True)
+    xc = tuple(t.detach().cuda().requires_grad_() for t in x)
+    gpu = copy.deepcopy(layer).to("cuda")
+    assert all(rel(a.cpu(), b) < 1e-12 for a, b in zip(gpu(*xc), layer(*x)))
+    assert max(rel(a.cpu(), b) for a, b in zip(grads(gpu, xc), grads(layer, x))) < 1e-12
+
+
+@pytest.mark.slow
+def test_torch_compile_smoke():
+    layer = InverseDynamics(TREE, coords="q")
+    x = state(TREE, (2,), seed=15, requires_grad=True)
+    compiled = torch.compile(layer, backend="eager")
+    assert torch.equal(compiled(*x), layer(*x))
+    assert max(rel(a, b) for a, b in zip(grads(compiled, x), grads(layer, x))) < 1e-14

@@ -1,0 +1,443 @@
+"""Model loaders, builder, Pinocchio configuration interop and Model utilities."""
+
+from __future__ import annotations
+
+import math
+import re
+import warnings
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import robots as rb
+import torch
+
+from torchcmtm import JointType, Model, ModelBuilder, forward_kinematics, inverse_dynamics
+from torchcmtm.urdf import URDFError
+
+F64 = torch.float64
+ROBOTS = list(rb.ROBOT_FILES)
+
+
+def close(a, b, tol: float) -> None:
+    err = rb.rel_err(a, b)
+    assert err <= tol, f"relative error {err:.3e} > {tol:.1e}"
+
+
+def strip_mimic(text: str) -> str:
+    """Remove ``<mimic .../>`` (Pinocchio ignores mimic tags unless asked)."""
+    return re.sub(r"<mimic\b[^>]*/>", "", text)
+
+
+def pin_params(pm):
+    """Per-joint placements and inertias of a pinocchio model, in joint order."""
+    js = range(1, pm.njoints)
+    return dict(
+        R_off=np.stack([pm.jointPlacements[i].rotation for i in js]),
+        p_off=np.stack([pm.jointPlacements[i].translation for i in js]),
+        mass=np.array([pm.inertias[i].mass for i in js]),
+        com=np.stack([pm.inertias[i].lever for i in js]),
+        inertia=np.stack([pm.inertias[i].inertia for i in js]),
+    )
+
+
+def check_against_pinocchio(model: Model, pm, tol: float = 1e-14) -> None:
+    assert list(model.joint_names) == list(pm.names[1:])
+    assert model.nv == model.nq == pm.nv
+    assert list(model.parents) == [pm.parents[i] - 1 for i in range(1, pm.njoints)]
+    for name, ref in pin_params(pm).items():
+        close(getattr(model, name), ref, tol)
+
+
+# --- loaders against Pinocchio ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_from_pinocchio_matches_pinocchio(name):
+    pm = rb.cached_pin_model(name)
+    model = Model.from_pinocchio(pm)
+    check_against_pinocchio(model, pm, 0)
+    assert model.dtype == F64
+    assert (model.joint_types[0] == JointType.FREE) == rb.is_floating(name)
+
+
+@pytest.mark.filterwarnings("ignore:URDF links without <inertial>")
+@pytest.mark.parametrize("name", ["ur5", "solo12", "talos_reduced"])
+def test_from_urdf_matches_pinocchio(name):
+    model = Model.from_urdf(rb.urdf_path(name), floating_base=rb.is_floating(name))
+    pm = rb.cached_pin_model(name)
+    check_against_pinocchio(model, pm, 1e-14)
+    # both loaders give the same kinematics
+    q, qd, qdd = rb.random_state(model, seed=1)
+    k1, k2 = forward_kinematics(model, q, qd, qdd), forward_kinematics(rb.torch_model(name),
+                                                                       q, qd, qdd)
+    for a, b in zip(k1, k2):
+        close(a, b, 1e-14)
+
+
+@pytest.mark.filterwarnings("ignore:URDF links without <inertial>")
+def test_from_urdf_panda_mimic_joint_is_independent_with_a_warning():
+    """panda.urdf has a mimic joint (panda_finger_joint2); like Pinocchio (without
+    mimic=True), from_urdf keeps it as an independent joint and warns, naming it."""
+    with pytest.warns(UserWarning, match="mimic joints are treated as independent joints: "
+                                         "panda_finger_joint2"):
+        model = Model.from_urdf(rb.urdf_path("panda"))
+    check_against_pinocchio(model, rb.cached_pin_model("panda"), 1e-14)
+
+
+@pytest.mark.filterwarnings("ignore:URDF links without <inertial>")
+def test_from_urdf_panda_mimic_error_mode_raises():
+    with pytest.raises(URDFError, match="'panda_finger_joint2'.*mimic joints are not supported"):
+        Model.from_urdf(rb.urdf_path("panda"), mimic="error")
+
+
+@pytest.mark.filterwarnings("ignore:URDF links without <inertial>")
+def test_from_urdf_panda_without_mimic_tag_matches_pinocchio():
+    text = strip_mimic(rb.urdf_path("panda").read_text())
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="mimic")
+        model = Model.from_urdf(text)
+    check_against_pinocchio(model, rb.cached_pin_model("panda"), 1e-14)
+
+
+# --- fixed-joint merging -------------------------------------------------------------------
+
+
+def _link(name, m, xyz="0 0 0", rpy="0 0 0", inertia=(0.1, 0.01, 0.02, 0.2, 0.03, 0.25)):
+    keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+    attrs = " ".join(f'{k}="{v}"' for k, v in zip(keys, inertia))
+    return (f'<link name="{name}"><inertial><origin xyz="{xyz}" rpy="{rpy}"/>'
+            f'<mass value="{m}"/><inertia {attrs}/></inertial></link>')
+
+
+def _joint(name, type, parent, child, xyz, rpy, axis=None, limit=False):
+    body = f'<origin xyz="{xyz}" rpy="{rpy}"/>'
+    if axis:
+        body += f'<axis xyz="{axis}"/>'
+    if limit:
+        body += '<limit lower="-2" upper="2" effort="10" velocity="3"/>'
+    return (f'<joint name="{name}" type="{type}"><parent link="{parent}"/>'
+            f'<child link="{child}"/>{body}</joint>')
+
+
+MERGE_URDF = "".join([
+    '<robot name="merge">',
+    _link("base", 2.0, "0.1 0 0"),
+    _link("l1", 1.5, "0.01 0.02 0.3", "0.1 0.2 0.3"),
+    _link("l1_tool", 0.7, "0.05 -0.02 0.1", "-0.3 0.4 0.2", (0.02, 0.001, -0.002, 0.03, 0.004,
+                                                               0.04)),
+    _link("l1_tip", 0.2, "0.01 0.01 0.01"),
+    _link("l2", 0.9, "0 0.1 0"),
+    _link("plate", 0.3, "0 0 -0.05"),
+    _joint("j1", "revolute", "base", "l1", "0 0 0.2", "0.1 -0.2 0.3", "0 0 1", True),
+    _joint("tool_joint", "fixed", "l1", "l1_tool", "0.1 0.2 0.3", "0.5 0.2 -0.4"),
+    _joint("tip_joint", "fixed", "l1_tool", "l1_tip", "0 0.05 0.1", "0.3 0 0.1"),
+    _joint("j2", "continuous", "l1_tip", "l2", "0.3 0 0.1", "0 0.3 0", "0 1 0"),
+    _joint("plate_joint", "fixed", "base", "plate", "0 0 -0.1", "0 0 0.7"),
+    "</robot>",
+])
+
+
+@pytest.mark.parametrize("floating", [False, True])
+def test_fixed_joint_merging_matches_pinocchio(floating):
+    model = Model.from_urdf(MERGE_URDF, floating_base=floating)
+    pm = (pin.buildModelFromXML(MERGE_URDF, pin.JointModelFreeFlyer()) if floating
+          else pin.buildModelFromXML(MERGE_URDF))
+    check_against_pinocchio(model, pm, 1e-15)
+    off = int(floating)
+    # the merged links' mass sits on j1 (and, floating, the plate's on the root)
+    close(model.mass[off], 1.5 + 0.7 + 0.2, 1e-15)
+    moving_mass = sum(pm.inertias[i].mass for i in range(1, pm.njoints))
+    close(model.mass.sum(), moving_mass, 1e-15)
+    assert model.continuous[-1] and not model.continuous[off]
+    # merged links are named frames on their moving ancestor with the composed placement
+    data = pm.createData()
+    for name in ("l1_tool", "l1_tip", "plate"):
+        f = pm.frames[pm.getFrameId(name)]
+        ours = model.frames[name]
+        assert ours.link == f.parentJoint - 1
+        close(ours.R, np.array(f.placement.rotation), 1e-15)
+        close(ours.p, np.array(f.placement.translation), 1e-15)
+    # and their world placement agrees with Pinocchio's updateFramePlacements
+    from torchcmtm import frame_motion
+
+    q = rb.random_state(model, seed=3)[0]
+    pin.forwardKinematics(pm, data, rb.pin_config(model, q))
+    pin.updateFramePlacements(pm, data)
+    fm = frame_motion(model, forward_kinematics(model, q), ["l1_tool", "l1_tip", "plate"])
+    for k, name in enumerate(("l1_tool", "l1_tip", "plate")):
+        oMf = data.oMf[pm.getFrameId(name)]
+        close(fm.R[k], np.array(oMf.rotation), 1e-14)
+        close(fm.p[k], np.array(oMf.translation), 1e-14)
+
+
+def test_builder_fixed_merging_equals_pinocchio_appended_bodies():
+    """ModelBuilder merges fixed joints like Pinocchio's appendBodyToJoint (random tree)."""
+    spec = rb.random_spec(["revolute", "fixed", "fixed", "spherical", "fixed", "prismatic"],
+                          [-1, 0, 1, 2, 3, 4], seed=4)
+    check_against_pinocchio(rb.build_torch(spec), rb.build_pin(spec), 1e-14)
+
+
+# --- Pinocchio configuration interop -------------------------------------------------------
+
+MIXED = (["revolute", "spherical", "continuous", "prismatic", "spherical", "continuous"],
+         [-1, 0, 1, 1, 3, 4])
+
+
+def _mixed_model(floating=True):
+    spec = rb.random_spec(*MIXED, seed=5, floating=floating)
+    return rb.build_torch(spec), rb.build_pin(spec)
+
+
+def test_pinocchio_models_with_continuous_joints_have_nq_two():
+    model, pm = _mixed_model()
+    assert pm.nq == model.nq + 1 + 2 + 2  # free (+1), 2 spherical (+1 each), 2 RUB (+1 each)
+    assert sum(model.continuous) == 2
+
+
+def test_q_to_and_from_pinocchio_round_trip():
+    model, pm = _mixed_model()
+    q = rb.random_state(model, seed=6, batch=(7,))[0]
+    qp = model.q_to_pinocchio(q)
+    assert qp.shape == (7, pm.nq)
+    close(model.q_from_pinocchio(qp), q, 1e-15)
+    for k in range(7):
+        ref = rb.pin_config(model, q[k])  # Pinocchio's own exp3 -> quaternion, cos/sin
+        got = qp[k].numpy()
+        # quaternions may differ by sign only: compare as rotations through Pinocchio
+        assert pm.nq == ref.size
+        data1, data2 = pm.createData(), pm.createData()
+        pin.forwardKinematics(pm, data1, ref)
+        pin.forwardKinematics(pm, data2, got)
+        for i in range(1, pm.njoints):
+            close(data2.oMi[i].homogeneous, data1.oMi[i].homogeneous, 1e-14)
+        assert pin.isNormalized(pm, got, 1e-14)
+
+
+def test_q_from_pinocchio_ignores_quaternion_sign_and_matches_pinocchio_fk():
+    model, pm = _mixed_model()
+    np.random.seed(7)
+    for _ in range(5):
+        qp = pin.randomConfiguration(pm, -np.ones(pm.nq), np.ones(pm.nq))
+        q = model.q_from_pinocchio(torch.from_numpy(qp))
+        flipped = qp.copy()
+        for i in range(1, pm.njoints):  # negate every quaternion
+            jm = pm.joints[i]
+            if jm.shortname() in ("JointModelSpherical", "JointModelFreeFlyer"):
+                s = jm.idx_q + (3 if jm.shortname() == "JointModelFreeFlyer" else 0)
+                flipped[s:s + 4] *= -1
+        close(model.q_from_pinocchio(torch.from_numpy(flipped)), q, 1e-15)
+        # our FK at q equals Pinocchio's FK at its own configuration
+        data = pm.createData()
+        pin.forwardKinematics(pm, data, qp)
+        kin = forward_kinematics(model, q)
+        for i in range(1, pm.njoints):
+            close(kin.R[i - 1], np.array(data.oMi[i].rotation), 1e-14)
+            close(kin.p[i - 1], np.array(data.oMi[i].translation), 1e-14)
+
+
+def test_continuous_joint_angle_wraps():
+    model, pm = _mixed_model(floating=False)
+    q = rb.random_state(model, seed=8)[0]
+    c = [i for i, cont in enumerate(model.continuous) if cont]
+    q2 = q.clone()
+    for i in c:
+        q2[model.v_start[i]] += 2 * math.pi
+    close(model.q_to_pinocchio(q2), model.q_to_pinocchio(q), 1e-14)
+    back = model.q_from_pinocchio(model.q_to_pinocchio(q2))
+    close(back, q, 1e-14)  # atan2 returns the angle in (-pi, pi]
+
+
+def test_from_pinocchio_continuous_unaligned_axis():
+    """A URDF continuous joint with a non-coordinate axis becomes Pinocchio's
+    JointModelRevoluteUnboundedUnaligned, which from_pinocchio must convert."""
+    xml = MERGE_URDF.replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0.6 0.8"/>')
+    pm = pin.buildModelFromXML(xml)
+    assert pm.joints[2].shortname() == "JointModelRevoluteUnboundedUnaligned"
+    model = Model.from_pinocchio(pm)
+    close(model.axis[1], [0.0, 0.6, 0.8], 1e-15)
+    check_against_pinocchio(model, pm, 1e-15)
+
+
+# --- Model utilities ------------------------------------------------------------------------
+
+
+def test_model_to_float32():
+    model = rb.torch_model("solo12")
+    m32 = model.to(torch.float32)
+    assert m32.dtype == torch.float32
+    for name, t in m32.parameters().items():
+        assert t.dtype == torch.float32, name
+    assert all(f.R.dtype == torch.float32 and f.p.dtype == torch.float32
+               for f in m32.frames.values())
+    assert m32.K_dof.dtype == m32.K_full.dtype == m32.q_lower.dtype == torch.float32
+    assert model.dtype == F64  # the original is untouched
+    q, qd, qdd = rb.random_state(model, seed=9)
+    tau64 = inverse_dynamics(model, q, qd, qdd).tau
+    tau32 = inverse_dynamics(m32, q.float(), qd.float(), qdd.float()).tau
+    assert tau32.dtype == torch.float32
+    close(tau32, tau64, 1e-5)
+    close(m32.to(F64).mass, model.mass, 1e-7)
+
+
+def test_model_to_rejects_integer_dtype():
+    with pytest.raises(TypeError, match="floating"):
+        rb.torch_model("ur5").to(torch.int64)
+
+
+def test_replace_parameters_matches_pinocchio():
+    name = "ur5"
+    model, pm = rb.torch_model(name), pin.Model(rb.cached_pin_model(name))
+    g = torch.Generator().manual_seed(10)
+    mass = model.mass * (1 + torch.rand(model.n_links, generator=g, dtype=F64))
+    com = model.com + 0.05 * torch.randn(model.n_links, 3, generator=g, dtype=F64)
+    new = model.replace(mass=mass, com=com)
+    assert new.mass is mass and new.com is com and new.inertia is model.inertia
+    for i in range(1, pm.njoints):
+        Y = pm.inertias[i]
+        pm.inertias[i] = pin.Inertia(float(mass[i - 1]), com[i - 1].numpy(), Y.inertia)
+    q, qd, qdd = rb.random_state(model, seed=11)
+    tau_ref, _ = rb.pin_rnea(pm, model, q, qd, qdd)
+    close(inverse_dynamics(new, q, qd, qdd).tau, tau_ref, 1e-14)
+    assert rb.rel_err(inverse_dynamics(model, q, qd, qdd).tau, tau_ref) > 1e-3
+
+
+def test_replace_batched_and_differentiable_parameters():
+    model = rb.torch_model("ur5")
+    g = torch.Generator().manual_seed(12)
+    masses = model.mass * (1 + torch.rand(3, model.n_links, generator=g, dtype=F64))
+    masses.requires_grad_(True)
+    batched = model.replace(mass=masses)
+    q, qd, qdd = rb.random_state(model, seed=13)
+    tau = inverse_dynamics(batched, q, qd, qdd).tau
+    assert tau.shape == (3, model.nv)
+    for k in range(3):
+        one = model.replace(mass=masses[k].detach())
+        close(tau[k].detach(), inverse_dynamics(one, q, qd, qdd).tau, 1e-15)
+    w = torch.randn(3, model.nv, generator=g, dtype=F64)
+    (tau * w).sum().backward()
+    ref = torch.func.jacfwd(
+        lambda m: inverse_dynamics(model.replace(mass=m), q, qd, qdd).tau)(masses[0].detach())
+    close(masses.grad[0], w[0] @ ref, 1e-13)
+
+
+def test_replace_unknown_parameter():
+    with pytest.raises(KeyError, match="masses"):
+        rb.torch_model("ur5").replace(masses=torch.ones(6, dtype=F64))
+
+
+def test_index_lookups():
+    model = rb.torch_model("panda")
+    assert model.joint_index("panda_joint3") == 2
+    assert model.link_index("panda_link3") == 2
+    assert model.link_index("panda_joint3") == 2
+    assert list(model.joint_dofs("panda_joint3")) == [2]
+    solo = rb.torch_model("solo12")
+    assert list(solo.joint_dofs("root_joint")) == list(range(6))
+    assert list(solo.joint_dofs(1)) == [6]
+    with pytest.raises(KeyError, match="'no_such_joint'"):
+        model.joint_index("no_such_joint")
+    with pytest.raises(KeyError, match="'no_such_link'"):
+        model.link_index("no_such_link")
+
+
+def test_index_tables_of_a_branched_tree():
+    model, _ = _mixed_model(floating=False)
+    # parents (depth-first renumbering of MIXED): check ancestor and DoF tables directly
+    L = model.n_links
+    for j in range(L):
+        anc, k = set(), j
+        while k >= 0:
+            anc.add(k)
+            k = model.parents[k]
+        assert {k for k in range(L) if model.ancestors[j, k]} == anc
+    for r in range(model.nv):
+        for c in range(model.nv):
+            lr, lc = int(model.dof_link[r]), int(model.dof_link[c])
+            assert bool(model.anc_dof[r, c]) == bool(model.ancestors[lr, lc])
+            assert bool(model.desc_dof[r, c]) == (bool(model.ancestors[lc, lr]) and lr != lc)
+    assert model.K_full.shape == (6 * L, model.nv)
+
+
+# --- builder errors ---------------------------------------------------------------------------
+
+
+def _builder():
+    b = ModelBuilder()
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute", axis=(0, 0, 1), mass=1.0)
+    return b
+
+
+BUILDER_ERRORS = {
+    "unknown_parent": (lambda b: b.add_joint("j2", "nope", "l2", "revolute"), KeyError, "nope"),
+    "duplicate_child": (lambda b: b.add_joint("j2", "base", "l1", "revolute"), ValueError,
+                        "'l1' already exists"),
+    "duplicate_joint": (lambda b: b.add_joint("j1", "l1", "l2", "revolute"), ValueError,
+                        "'j1' is used twice"),
+    "bad_type": (lambda b: b.add_joint("j2", "l1", "l2", "planar"), ValueError, "planar"),
+    "zero_axis": (lambda b: b.add_joint("j2", "l1", "l2", "prismatic", axis=(0, 0, 0)),
+                  ValueError, "axis"),
+    "nan_axis": (lambda b: b.add_joint("j2", "l1", "l2", "revolute", axis=(math.nan, 0, 1)),
+                 ValueError, "axis"),
+    "negative_mass": (lambda b: b.add_joint("j2", "l1", "l2", "revolute", mass=-1.0),
+                      ValueError, "negative mass"),
+    "free_not_root": (lambda b: b.add_joint("j2", "l1", "l2", "free"), ValueError,
+                      "root joint"),
+    "root_twice": (lambda b: b.add_root("other"), ValueError, "already declared"),
+    "bad_offset_shape": (lambda b: b.add_joint("j2", "l1", "l2", "revolute", p=(1, 2)),
+                         ValueError, "shape"),
+    "frame_unknown_link": (lambda b: b.add_frame("f", "nope"), KeyError, "nope"),
+    "frame_twice": (lambda b: (b.add_frame("f", "l1"), b.add_frame("f", "l1")), ValueError,
+                    "'f' is used twice"),
+}
+
+
+@pytest.mark.parametrize("case", list(BUILDER_ERRORS))
+def test_builder_errors(case):
+    fn, exc, match = BUILDER_ERRORS[case]
+    with pytest.raises(exc, match=match):
+        fn(_builder())
+
+
+def test_builder_without_moving_joint():
+    b = ModelBuilder()
+    b.add_root("base")
+    b.add_joint("f", "base", "l1", "fixed")
+    with pytest.raises(ValueError, match="no moving joint"):
+        b.build()
+
+
+def test_model_constructor_checks_parent_order():
+    model = rb.torch_model("ur5")
+    with pytest.raises(ValueError, match="parents"):
+        Model(model.joint_names, model.link_names, (1, 0, 1, 2, 3, 4), model.joint_types,
+              model.axis, model.R_off, model.p_off, model.mass, model.com, model.inertia)
+
+
+def test_from_pinocchio_unsupported_joint():
+    pm = pin.Model()
+    pm.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), "planar_joint")
+    with pytest.raises(ValueError, match="planar_joint.*not supported"):
+        Model.from_pinocchio(pm)
+
+
+def test_builder_model_is_self_consistent():
+    """Builder output: link names, types, limits and frames as declared."""
+    b = ModelBuilder(name="arm")
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute", axis=(0, 0, 2), lower=-1.0, upper=1.5,
+                velocity_limit=3.0, effort_limit=7.0)
+    b.add_joint("j2", "l1", "l2", "spherical", p=(0.1, 0, 0))
+    b.add_frame("tip", "l2", p=(0.2, 0, 0))
+    model = b.build()
+    assert model.name == "arm"
+    assert model.link_names == ("l1", "l2") and model.joint_names == ("j1", "j2")
+    assert model.joint_types == (JointType.REVOLUTE, JointType.SPHERICAL)
+    close(model.axis[0], [0, 0, 1], 0)
+    assert model.q_lower[0] == -1.0 and model.q_upper[0] == 1.5
+    assert model.v_limit[0] == 3.0 and model.tau_limit[0] == 7.0
+    assert torch.isinf(model.q_lower[1:]).all() and torch.isinf(model.q_upper[1:]).all()
+    assert model.frames["tip"].link == 1
+    close(model.frames["tip"].p, [0.2, 0, 0], 0)
+    assert model.frames["base"].link == -1

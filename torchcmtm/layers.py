@@ -1,0 +1,360 @@
+"""``nn.Module`` layers over the functional core; inverse dynamics with an analytical backward.
+
+The modules are thin shells in the PyTorch/kornia style.  :class:`ModelModule` holds a
+:class:`~torchcmtm.Model`'s tensors as buffers, or as :class:`~torch.nn.Parameter` s for the
+ones named learnable, so ``.to(device, dtype)``, ``state_dict`` and optimisers just work;
+:meth:`ModelModule.model` rebuilds the :class:`~torchcmtm.Model` around the current tensors
+and each layer's ``forward`` is one call into the functional core.
+
+:class:`InverseDynamicsFunction` computes ``tau`` (and on request the joint wrenches
+``f_j^{p(j)}``) by :func:`~torchcmtm.inverse_dynamics` (eqs. 13, 38, 39); its backward is the
+vector-Jacobian product with the analytical Jacobians, ``d tau = K^T N`` (eqs. 39, 78) from
+:func:`~torchcmtm.torque_jacobian`, or ``N`` from :func:`~torchcmtm.joint_wrench_jacobian`
+when the wrenches are outputs too.  Gradients are always those of the tensors passed in, so
+they equal plain autograd's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import as_state, as_vector
+from .dynamics import GRAVITY, inverse_dynamics
+from .jacobians import (
+    COORDS,
+    Jacobian,
+    coordinate_jet,
+    joint_wrench_jacobian,
+    torque_jacobian,
+    velocity_from_qdot,
+)
+from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
+from .model import Frame, Model
+
+PARAMS = ("R_off", "p_off", "mass", "com", "inertia")
+_LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
+
+
+class ModelModule(nn.Module):
+    """A :class:`~torchcmtm.Model` whose tensors are module buffers or Parameters.
+
+    Buffers: ``axis (L, 3)``; the parameters ``R_off (*Bm, L, 3, 3)``, ``p_off (*Bm, L, 3)``,
+    ``mass (*Bm, L)``, ``com (*Bm, L, 3)``, ``inertia (*Bm, L, 3, 3)``; the limits
+    ``q_lower``, ``q_upper``, ``v_limit``, ``tau_limit (nv,)``; the named frames' placements
+    ``frame_R (F, 3, 3)``, ``frame_p (F, 3)``.  The parameters named in ``learnable`` (some
+    of :data:`PARAMS`) are :class:`~torch.nn.Parameter` s instead.  All are copies: the
+    module never writes into ``model``.  Names, parents and joint types stay Python data.
+
+    A learnable ``R_off`` is a plain 3x3 matrix: a gradient step moves it off SO(3), and a
+    learnable ``inertia`` is not kept positive definite; constrain them in the caller.
+    """
+
+    def __init__(self, model: Model, learnable: Sequence[str] = ()):
+        super().__init__()
+        if isinstance(learnable, str):
+            learnable = (learnable,)
+        unknown = sorted(set(learnable) - set(PARAMS))
+        if unknown:
+            raise ValueError(f"learnable: unknown parameters {unknown}; expected some of "
+                             f"{list(PARAMS)}")
+        self._structure = (model.joint_names, model.link_names, model.parents,
+                           model.joint_types)
+        self._continuous, self._name = model.continuous, model.name
+        self._frames = tuple((f.name, f.link) for f in model.frames.values())
+        for name in ("axis",) + _LIMITS:
+            self.register_buffer(name, getattr(model, name).detach().clone())
+        for name in PARAMS:
+            t = getattr(model, name).detach().clone()
+            if name in learnable:
+                self.register_parameter(name, nn.Parameter(t))
+            else:
+                self.register_buffer(name, t)
+        fr = list(model.frames.values())
+        kw = dict(dtype=model.dtype, device=model.device)
+        self.register_buffer("frame_R", torch.stack([f.R for f in fr]).to(**kw) if fr
+                             else torch.zeros(0, 3, 3, **kw))
+        self.register_buffer("frame_p", torch.stack([f.p for f in fr]).to(**kw) if fr
+                             else torch.zeros(0, 3, **kw))
+
+    def model(self) -> Model:
+        """The :class:`~torchcmtm.Model` around the module's current tensors (no copies)."""
+        frames = {n: Frame(n, link, R, p)
+                  for (n, link), R, p in zip(self._frames, self.frame_R, self.frame_p)}
+        return Model(*self._structure, self.axis, self.R_off, self.p_off, self.mass, self.com,
+                     self.inertia, frames, self.q_lower, self.q_upper, self.v_limit,
+                     self.tau_limit, self._continuous, self._name)
+
+    def extra_repr(self) -> str:
+        return f"{self._name!r}, links={len(self._structure[0])}"
+
+
+def _robot(model: Model | ModelModule) -> ModelModule:
+    if isinstance(model, ModelModule):
+        return model
+    if isinstance(model, Model):
+        return ModelModule(model)
+    raise TypeError(f"model must be a torchcmtm.Model or a ModelModule, got "
+                    f"{type(model).__name__}")
+
+
+def _check_coords(coords: str) -> str:
+    if coords not in COORDS:
+        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
+    return coords
+
+
+def _broadcast_state(model: Model, q, qd, qdd) -> tuple[Tensor, ...]:
+    """The checked state, expanded to one batch shape (as velocity_from_qdot needs).
+
+    Views only; autograd sums the gradients back to the callers' shapes.
+    """
+    return torch.broadcast_tensors(*as_state(model, q, qd, qdd)[:3])
+
+
+def _gravity_tensor(model: Model, gravity) -> Tensor | None:
+    return None if gravity is None else as_vector("gravity", gravity, model, 3)
+
+
+def _gravity_buffer(robot: ModelModule, gravity) -> Tensor | None:
+    g = _gravity_tensor(robot.model(), gravity)
+    return None if g is None else g.detach().clone()
+
+
+# --- inverse dynamics with the analytical backward ---------------------------------------------
+
+
+def _with_params(model: Model, params: Sequence[Tensor]) -> Model:
+    """``model`` rebuilt around the tensors ``params`` (in :data:`PARAMS` order).
+
+    Always a rebuild: under ``torch.func`` transforms the Function runs on unwrapped tensors,
+    and a model built inside a transform holds index tables (``K_full``, ...) wrapped at the
+    transform's level, which must not be used below it.
+    """
+    return model.rebuilt(**dict(zip(PARAMS, params)))
+
+
+def _outputs(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Tensor, qdd: Tensor,
+             gravity: Tensor | None, f_ext: Tensor | None):
+    """``tau`` or ``(tau, f_joint)``; with coords "q", ``qd``, ``qdd`` are qdot, qddot."""
+    if coords == "q":
+        qd, qdd = velocity_from_qdot(model, q, qd, qdd)
+    dyn = inverse_dynamics(model, q, qd, qdd, gravity, f_ext)
+    return (dyn.tau, dyn.f_joint) if wrenches else dyn.tau
+
+
+def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Tensor,
+                    qdd: Tensor, gravity: Tensor | None, f_ext: Tensor | None) -> list[Tensor]:
+    """Derivatives of the outputs w.r.t. the input tensors q, qd, qdd: three (*B, rows, nv).
+
+    Rows are ``tau`` (nv), then with ``wrenches`` the flattened ``f_joint`` (6 L):
+    ``[K^T N; N]`` (eqs. 39, 78).  With coords "tangent" the analytical Jacobians are w.r.t.
+    ``d theta``; the rotation-vector input varies it by ``d theta = J dq`` (the SE(3)/SO(3)
+    right Jacobian of :func:`~torchcmtm.coordinate_jet`), so those columns are chained.
+    """
+    psi, psid = (qd, qdd) if coords == "tangent" else velocity_from_qdot(model, q, qd, qdd)
+    if wrenches:
+        N = joint_wrench_jacobian(model, q, psi, psid, coords, gravity=gravity, f_ext=f_ext)
+        jac = [torch.cat((model.K_full.mT @ n.flatten(-3, -2), n.flatten(-3, -2)), dim=-2)
+               for n in N]
+    else:
+        jac = list(torque_jacobian(model, q, psi, psid, coords, gravity=gravity, f_ext=f_ext))
+    jet = coordinate_jet(model, q, qd, qdd) if coords == "tangent" else None
+    if jet is not None:
+        chained = jac[0].index_select(-1, jet.dofs) @ jet.J
+        jac[0] = jac[0].index_copy(-1, jet.dofs, chained)
+    return jac
+
+
+class InverseDynamicsFunction(torch.autograd.Function):
+    """``tau`` (or ``(tau, f_joint)``) with the analytical vector-Jacobian product as backward.
+
+    ``apply(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params)``: ``params`` are
+    ``model``'s tensors in :data:`PARAMS` order, passed so that autograd sees them; use
+    :func:`inverse_dynamics_ad`, which fills them in.  Backward: ``grad_x = g @ dy/dx`` for
+    x in (q, qd, qdd), one batched Jacobian evaluation (:func:`_state_jacobian`); the
+    gradients of ``gravity``, ``f_ext`` and the model parameters, when they need one, are a
+    ``torch.func.vjp`` of the forward (plain autograd, one extra forward/backward pass).
+    In both coords the gradient of q is w.r.t. its entries (rotation vectors), as autograd's.
+    The forward keeps no graph; the backward is made of differentiable operations, so double
+    backward (Hessians) works.
+    Reverse mode only: forward-mode AD (``torch.func.jvp``/``jacfwd``) is not implemented.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params):
+        return _outputs(_with_params(model, params), coords, wrenches, q, qd, qdd, gravity,
+                        f_ext)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        model, coords, wrenches, *tensors = inputs
+        ctx.save_for_backward(*tensors)
+        ctx.model, ctx.coords, ctx.wrenches = model, coords, wrenches
+
+    @staticmethod
+    def backward(ctx, *grads):
+        q, qd, qdd, gravity, f_ext, *params = ctx.saved_tensors
+        model, coords, wrenches = _with_params(ctx.model, params), ctx.coords, ctx.wrenches
+        need = ctx.needs_input_grad[3:]
+        out = [None] * len(need)
+        if any(need[:3]):
+            g = torch.cat((grads[0], grads[1].flatten(-2)), dim=-1) if wrenches else grads[0]
+            jac = _state_jacobian(model, coords, wrenches, q, qd, qdd, gravity, f_ext)
+            for i, (x, J) in enumerate(zip((q, qd, qdd), jac)):
+                if need[i]:
+                    out[i] = (g.unsqueeze(-2) @ J).squeeze(-2).sum_to_size(x.shape)
+        others = [gravity, f_ext, *params]
+        wanted = [k for k in range(len(others)) if need[3 + k]]
+        if wanted:
+            def fn(*xs):
+                o = list(others)
+                for k, x in zip(wanted, xs):
+                    o[k] = x
+                return _outputs(_with_params(model, o[2:]), coords, wrenches, q, qd, qdd,
+                                o[0], o[1])
+
+            _, pullback = torch.func.vjp(fn, *(others[k] for k in wanted))
+            for k, gk in zip(wanted, pullback(tuple(grads) if wrenches else grads[0])):
+                out[3 + k] = gk
+        return (None, None, None, *out)
+
+
+def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
+                        qdd: Tensor | None = None, gravity=GRAVITY, f_ext: Tensor | None = None,
+                        coords: str = "tangent", return_wrenches: bool = False,
+                        analytical_grad: bool = True):
+    """Joint torques, differentiated by the analytical Jacobians (or plain autograd).
+
+    Args:
+        model, gravity, f_ext: as :func:`~torchcmtm.inverse_dynamics`.
+        q: (*B, nq).  qd, qdd: (*B, nv); zeros if None.  With ``coords="tangent"`` they are
+            the library's state (``qd = psi``, ``qdd = psidot``); with ``coords="q"`` they are
+            the time derivatives of q (``qdot``, ``qddot``), converted by
+            :func:`~torchcmtm.velocity_from_qdot`.
+        return_wrenches: also return the joint wrenches ``f_joint (*B, L, 6)``.
+        analytical_grad: backward by :class:`InverseDynamicsFunction`; False: plain autograd
+            through the forward recursion (and forward-mode AD).
+
+    Returns:
+        ``tau (*B, nv)``, or ``(tau, f_joint)``; the values of
+        :func:`~torchcmtm.inverse_dynamics` and, for either choice of backward, the same
+        gradients w.r.t. every tensor input (q, qd, qdd, gravity, f_ext, model parameters).
+    """
+    _check_coords(coords)
+    q, qd, qdd = _broadcast_state(model, q, qd, qdd)
+    gravity = _gravity_tensor(model, gravity)
+    if not analytical_grad:
+        return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
+    return InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
+                                         gravity, f_ext, *(getattr(model, n) for n in PARAMS))
+
+
+# --- modules -----------------------------------------------------------------------------------
+
+
+class InverseDynamics(nn.Module):
+    """Inverse dynamics layer: ``forward(q, qd, qdd, f_ext)`` is :func:`inverse_dynamics_ad`.
+
+    Args:
+        model: a :class:`~torchcmtm.Model`, or a :class:`ModelModule` to share its tensors
+            (e.g. learnable inertias) with other layers.
+        gravity: (3,) world gravity, kept as the buffer ``gravity``; None for none.
+        coords, analytical_grad, return_wrenches: as :func:`inverse_dynamics_ad`.
+
+    ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
+    ``torch.func.vmap``, ``grad``, ``vjp``, ``jacrev`` (and ``functional_call``); forward
+    mode (``jacfwd``, ``jvp``) needs ``analytical_grad=False``.
+    """
+
+    def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
+                 analytical_grad: bool = True, return_wrenches: bool = False):
+        super().__init__()
+        self.robot = _robot(model)
+        self.coords = _check_coords(coords)
+        self.analytical_grad, self.return_wrenches = analytical_grad, return_wrenches
+        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
+
+    def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
+                f_ext: Tensor | None = None):
+        return inverse_dynamics_ad(self.robot.model(), q, qd, qdd, self.gravity, f_ext,
+                                   self.coords, self.return_wrenches, self.analytical_grad)
+
+    def extra_repr(self) -> str:
+        return (f"coords={self.coords!r}, analytical_grad={self.analytical_grad}, "
+                f"return_wrenches={self.return_wrenches}")
+
+
+class ForwardKinematics(nn.Module):
+    """Forward kinematics layer (plain autograd; no custom backward).
+
+    ``forward(q, qd=None, qdd=None)`` returns :func:`~torchcmtm.forward_kinematics`'s
+    :class:`~torchcmtm.Kinematics` of all links, or, when ``frames`` (names of the model's
+    frames) are given, their :class:`~torchcmtm.FrameMotion` (:func:`~torchcmtm.frame_motion`).
+    :meth:`position` is the world position of those frames (or of the link origins), e.g.
+    an end effector's: ``ForwardKinematics(model, ["tool"]).position(q)[..., 0, :]``.
+    """
+
+    def __init__(self, model: Model | ModelModule, frames: Sequence[str] | None = None):
+        super().__init__()
+        self.robot = _robot(model)
+        if frames is not None:
+            frames = (frames,) if isinstance(frames, str) else tuple(frames)
+            known = self.robot.model().frames
+            missing = [f for f in frames if f not in known]
+            if missing or not frames:
+                raise KeyError(f"frames: unknown or no frame names {missing}; known frames: "
+                               f"{sorted(known)}")
+        self.frames = frames
+
+    def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None
+                ) -> Kinematics | FrameMotion:
+        model = self.robot.model()
+        kin = forward_kinematics(model, q, qd, qdd)
+        return kin if self.frames is None else frame_motion(model, kin, self.frames)
+
+    def position(self, q: Tensor) -> Tensor:
+        """World positions (*B, F, 3) of the frames, or (*B, L, 3) of the link origins."""
+        return self(q).p
+
+
+class TorqueJacobian(nn.Module):
+    """``d tau / d(q, qd, qdd)`` layer: :func:`~torchcmtm.torque_jacobian` as a module.
+
+    ``forward(q, qd, qdd, f_ext)`` -> :class:`~torchcmtm.Jacobian`, each ``(*B, nv, nv)``
+    (``(*B, n_rows, nv)`` with ``rows``).  The inputs follow :class:`InverseDynamics`:
+    with ``coords="q"`` they are ``(q, qdot, qddot)`` and the result is the Jacobian of
+    ``InverseDynamics(model, coords="q")``; with ``coords="tangent"`` they are
+    ``(q, psi, psidot)`` and the derivatives are w.r.t. ``(d theta, d psi, d psidot)``
+    (Pinocchio's ``computeRNEADerivatives``).
+    """
+
+    def __init__(self, model: Model | ModelModule, coords: str = "tangent",
+                 rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY):
+        super().__init__()
+        self.robot = _robot(model)
+        self.coords, self.rows = _check_coords(coords), rows
+        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
+
+    def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
+                f_ext: Tensor | None = None) -> Jacobian:
+        model = self.robot.model()
+        if self.coords == "q":
+            q, qd, qdd = _broadcast_state(model, q, qd, qdd)
+            qd, qdd = velocity_from_qdot(model, q, qd, qdd)
+        return torque_jacobian(model, q, qd, qdd, self.coords, self.rows, self.gravity, f_ext)
+
+
+__all__ = [
+    "PARAMS",
+    "ModelModule",
+    "InverseDynamicsFunction",
+    "inverse_dynamics_ad",
+    "InverseDynamics",
+    "ForwardKinematics",
+    "TorqueJacobian",
+]
