@@ -175,7 +175,7 @@ def test_nan_propagates_by_default_and_raises_under_check_finite():
 def test_bad_inputs_raise_clear_errors():
     model = mixed_tree()
     q, qd, qdd = random_state(model, 1)
-    with pytest.raises(ValueError, match=r"q must have shape \(\*B, %d\)" % model.nq):
+    with pytest.raises(ValueError, match=rf"q must have shape \(\*B, {model.nq}\)"):
         tc.inverse_dynamics(model, q[:-1], qd, qdd)
     with pytest.raises(ValueError, match=r"qdd must have shape"):
         tc.torque_jacobian(model, q, qd, qdd[..., :2])
@@ -189,8 +189,8 @@ def test_bad_inputs_raise_clear_errors():
         tc.inverse_dynamics(model, q.tolist())
     with pytest.raises(TypeError, match="is on meta"):
         tc.inverse_dynamics(model, q.to("meta"), qd, qdd)
-    with pytest.raises(ValueError, match=r"f_ext must be a tensor of shape \(\*B, %d, 6\)"
-                       % model.n_links):
+    with pytest.raises(ValueError,
+                       match=rf"f_ext must be a tensor of shape \(\*B, {model.n_links}, 6\)"):
         tc.inverse_dynamics(model, q, qd, qdd, f_ext=torch.zeros(model.n_links, 3,
                                                                  dtype=torch_f64))
     with pytest.raises(ValueError, match="gravity must have shape"):
