@@ -35,16 +35,53 @@ _SERIES_THRESHOLD = 2.0
 _SERIES_TERMS = 14
 
 
+def _levi_civita() -> list[list[list[float]]]:
+    """``E[k][i][j]``, the coefficient of ``x_k`` in ``[x x]_{ij}`` (eq. 3)."""
+    E = [[[0.0] * 3 for _ in range(3)] for _ in range(3)]
+    for k, i, j, sgn in ((0, 2, 1, 1), (0, 1, 2, -1), (1, 0, 2, 1), (1, 2, 0, -1),
+                         (2, 1, 0, 1), (2, 0, 1, -1)):
+        E[k][i][j] = float(sgn)
+    return E
+
+
+_SKEW = torch.tensor(_levi_civita(), dtype=torch.float64).reshape(3, 9)
+_MOTION = torch.zeros(6, 6, 6, dtype=torch.float64)
+_FORCE = torch.zeros(6, 6, 6, dtype=torch.float64)
+for _k in range(3):
+    _S = _SKEW[_k].reshape(3, 3)
+    _MOTION[3 + _k, :3, :3] = _S      # [w x] blocks on the diagonal
+    _MOTION[3 + _k, 3:, 3:] = _S
+    _MOTION[_k, :3, 3:] = _S          # [v x] top right
+    _FORCE[_k, :3, 3:] = _S           # [f x] top right and bottom left
+    _FORCE[_k, 3:, :3] = _S
+    _FORCE[3 + _k, 3:, 3:] = _S       # [n x] bottom right
+_INERTIA = torch.zeros(13, 6, 6, dtype=torch.float64)  # (m, h, Ibar) -> M of eq. (11)
+_INERTIA[0, :3, :3] = torch.eye(3, dtype=torch.float64)
+for _k in range(3):
+    _S = _SKEW[_k].reshape(3, 3)
+    _INERTIA[1 + _k, :3, 3:] = -_S
+    _INERTIA[1 + _k, 3:, :3] = _S
+for _k in range(9):
+    _INERTIA[4 + _k, 3 + _k // 3, 3 + _k % 3] = 1.0
+_MOTION, _FORCE = _MOTION.reshape(6, 36), _FORCE.reshape(6, 36)
+_INERTIA = _INERTIA.reshape(13, 36)
+_CONSTANTS: dict = {}
+
+
+def _constant(name: str, like: Tensor) -> Tensor:
+    """A structure tensor of this module in the dtype and device of ``like`` (cached)."""
+    key = (name, like.dtype, like.device)
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = globals()[name].to(dtype=like.dtype, device=like.device)
+    return _CONSTANTS[key]
+
+
 def skew(x: Tensor) -> Tensor:
     """Skew-symmetric matrix ``[x x]`` of eq. (3): ``skew(x) @ y == cross(x, y)``.
 
-    x: (*, 3) -> (*, 3, 3).
+    x: (*, 3) -> (*, 3, 3); one matrix product with a constant structure tensor.
     """
-    x1, x2, x3 = x.unbind(-1)
-    zero = torch.zeros_like(x1)
-    return torch.stack(
-        (zero, -x3, x2, x3, zero, -x1, -x2, x1, zero), dim=-1
-    ).reshape(x.shape + (3,))
+    return (x @ _constant("_SKEW", x)).unflatten(-1, (3, 3))
 
 
 def A_matrix(R: Tensor, p: Tensor) -> Tensor:
@@ -65,10 +102,7 @@ def motion_cross(v: Tensor) -> Tensor:
 
     v: (*, 6) -> (*, 6, 6); ``motion_cross(v1) @ v2`` is the product v1 . v2 (Lie bracket).
     """
-    lin, ang = skew(v[..., :3]), skew(v[..., 3:])
-    top = torch.cat((ang, lin), dim=-1)
-    bottom = torch.cat((torch.zeros_like(ang), ang), dim=-1)
-    return torch.cat((top, bottom), dim=-2)
+    return (v @ _constant("_MOTION", v)).unflatten(-1, (6, 6))
 
 
 def force_cross(f: Tensor) -> Tensor:
@@ -77,10 +111,7 @@ def force_cross(f: Tensor) -> Tensor:
     f: (*, 6) -> (*, 6, 6).  It satisfies ``[v .]^T f = +[f .] v`` (the identity of eq. 16 as
     corrected in ERRATA sec. 1).
     """
-    lin, ang = skew(f[..., :3]), skew(f[..., 3:])
-    top = torch.cat((torch.zeros_like(lin), lin), dim=-1)
-    bottom = torch.cat((lin, ang), dim=-1)
-    return torch.cat((top, bottom), dim=-2)
+    return (f @ _constant("_FORCE", f)).unflatten(-1, (6, 6))
 
 
 def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
@@ -130,10 +161,10 @@ def inertia_transform(R: Tensor, p: Tensor, m: Tensor, h: Tensor, Ibar: Tensor
 
 def inertia_matrix_from_params(m: Tensor, h: Tensor, Ibar: Tensor) -> Tensor:
     """The 6x6 ``M`` of eq. (11) from the origin form ``(m, h, Ibar)``. -> (*, 6, 6)."""
-    H = skew(h)
-    eye = torch.eye(3, dtype=H.dtype, device=H.device)
-    top = torch.cat((m[..., None, None] * eye, -H), dim=-1)
-    return torch.cat((top, torch.cat((H, Ibar.expand_as(H)), dim=-1)), dim=-2)
+    batch = torch.broadcast_shapes(m.shape, h.shape[:-1], Ibar.shape[:-2])
+    packed = torch.cat((m.expand(batch)[..., None], h.expand(batch + (3,)),
+                        Ibar.expand(batch + (3, 3)).flatten(-2)), dim=-1)
+    return (packed @ _constant("_INERTIA", packed)).unflatten(-1, (6, 6))
 
 
 def D_matrix(M: Tensor, v: Tensor) -> Tensor:
