@@ -1,6 +1,15 @@
 """torchcmtm: batched kinematics, inverse dynamics and their analytical Jacobians (CMTM)."""
 
 from ._checks import check_finite
+from .centroidal import (
+    Centroidal,
+    CentroidalDerivatives,
+    center_of_mass,
+    centroidal_derivatives,
+    centroidal_momentum,
+    centroidal_momentum_matrix,
+    com_jacobian,
+)
 from .dynamics import Dynamics, inverse_dynamics
 from .jacobians import (
     CoordinateJet,
@@ -23,6 +32,23 @@ from .layers import (
     inverse_dynamics_ad,
 )
 from .model import Frame, JointType, Model, ModelBuilder
+from .regressor import (
+    inertia_from_parameters,
+    inertial_parameters,
+    joint_torque_regressor,
+    joint_wrench_regressor,
+)
+from .simulation import (
+    ForwardDynamics,
+    ForwardDynamicsDerivatives,
+    Rollout,
+    forward_dynamics,
+    forward_dynamics_ad,
+    forward_dynamics_derivatives,
+    integrate,
+    mass_matrix,
+    rollout,
+)
 
 __all__ = [
     "Model",
@@ -51,4 +77,24 @@ __all__ = [
     "inverse_dynamics_ad",
     "ForwardKinematics",
     "TorqueJacobian",
+    "forward_dynamics",
+    "forward_dynamics_derivatives",
+    "ForwardDynamicsDerivatives",
+    "forward_dynamics_ad",
+    "ForwardDynamics",
+    "integrate",
+    "rollout",
+    "Rollout",
+    "mass_matrix",
+    "inertial_parameters",
+    "inertia_from_parameters",
+    "joint_torque_regressor",
+    "joint_wrench_regressor",
+    "center_of_mass",
+    "com_jacobian",
+    "centroidal_momentum",
+    "centroidal_momentum_matrix",
+    "centroidal_derivatives",
+    "Centroidal",
+    "CentroidalDerivatives",
 ]

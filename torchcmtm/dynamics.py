@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
 from .model import Model
-from .spatial import A_invT_vec, cross_motion_T, inertia_apply
+from .spatial import A_invT_vec, cross_motion_T, inertia_apply, inertia_transform
 
 GRAVITY = (0.0, 0.0, -9.81)
 
@@ -32,6 +32,16 @@ class Dynamics(NamedTuple):
     f_joint: Tensor
     f_link: Tensor
     kin: Kinematics
+
+
+def world_inertias(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
+    """World-frame inertia of every link about the world origin, origin form ``(m, h, Ibar)``.
+
+    ``A_k^{-T} M_k A_k^{-1}`` (eq. 11 transformed); shapes (*B, L), (*B, L, 3), (*B, L, 3, 3).
+    :func:`~torchcmtm.spatial.inertia_matrix_from_params` gives the 6x6 matrices.
+    """
+    m, h, Ibar = inertia_transform(kin.R, kin.p, *model.inertia_params())
+    return m.expand(kin.R.shape[:-2]), h, Ibar
 
 
 def check_f_ext(model: Model, f_ext) -> Tensor | None:
@@ -97,4 +107,5 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
     return Dynamics(tau, f_joint, f_link, kin)
 
 
-__all__ = ["Dynamics", "inverse_dynamics", "link_forces", "joint_forces", "GRAVITY"]
+__all__ = ["Dynamics", "inverse_dynamics", "link_forces", "joint_forces", "world_inertias",
+           "GRAVITY"]

@@ -43,8 +43,15 @@ from torch import Tensor
 from ._batching import default_chunk, in_chunks
 from ._checks import as_state
 from .cmtm import joint_variation_world, local_variation
-from .dynamics import GRAVITY, check_f_ext, inverse_dynamics, joint_forces, link_forces
-from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
+from .dynamics import (
+    GRAVITY,
+    check_f_ext,
+    inverse_dynamics,
+    joint_forces,
+    link_forces,
+    world_inertias,
+)
+from .kinematics import Kinematics, base_acceleration, kinematics, subtree_sum, world_axes
 from .model import JointType, Model
 from .spatial import (
     A_invT_vec,
@@ -55,7 +62,6 @@ from .spatial import (
     force_cross_vec,
     inertia_apply,
     inertia_matrix_from_params,
-    inertia_transform,
     motion_cross,
     rot,
     skew,
@@ -98,7 +104,7 @@ def _columns(model: Model, kin: Kinematics) -> _Columns:
     R, p, dl = kin.R, kin.p, model.dof_link
     nu, sigma = A_vec(R, p, kin.v), A_vec(R, p, kin.v_rel)
     alpha, varsigma = A_vec(R, p, kin.vd), A_vec(R, p, kin.a_rel)
-    a = A_vec(R[..., dl, :, :], p[..., dl, :], model.K_dof)
+    a = world_axes(model, kin)
     rho = joint_variation_world(a, nu[..., dl, :], sigma[..., dl, :], alpha[..., dl, :],
                                 varsigma[..., dl, :])
     return _Columns(a, rho, nu, sigma)
@@ -123,9 +129,7 @@ class _Composite(NamedTuple):
 
 def _world_links(model: Model, kin: Kinematics, nu: Tensor):
     """World-frame inertia (origin form), its 6x6 matrix, momentum and ``[nu .]^T M``."""
-    batch = kin.R.shape[:-3]
-    m, h, Ibar = inertia_transform(kin.R, kin.p, *model.inertia_params())
-    m = m.expand(batch + m.shape[-1:])
+    m, h, Ibar = world_inertias(model, kin)
     M = inertia_matrix_from_params(m, h, Ibar)
     mu = inertia_apply(m, h, Ibar, nu)
     Q = motion_cross(nu).mT @ M
@@ -149,22 +153,12 @@ def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Com
     """
     m, h, Ibar, _, mu, Q = _world_links(model, kin, nu)
     packed = torch.cat((m[..., None], h, Ibar.flatten(-2), mu), dim=-1)     # (*B, L, 19)
-    m, h, Ibar, mu = _subtree_sums(model, packed, None).split((1, 3, 9, 6), dim=-1)
+    m, h, Ibar, mu = subtree_sum(model, packed, -2).split((1, 3, 9, 6), dim=-1)
     m, Ibar = m[..., 0], Ibar.unflatten(-1, (3, 3))
     M = inertia_matrix_from_params(m, h, Ibar)
     P = (M @ motion_cross(sigma)).flatten(-2)                               # M^_k [sigma_k .]
-    Qh = _subtree_sums(model, Q.flatten(-2), P).unflatten(-1, (6, 6))
+    Qh = subtree_sum(model, Q.flatten(-2), -2, P).unflatten(-1, (6, 6))
     return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - M @ motion_cross(nu))
-
-
-def _subtree_sums(model: Model, x: Tensor, x_up: Tensor | None) -> Tensor:
-    """``y_j = x_j + sum_{k in C(j)} (y_k + x_up_k)`` level by level; x, x_up (*B, L, n)."""
-    parts = to_levels(model, x, -2)
-    ups = None if x_up is None else to_levels(model, x_up, -2)
-    for d in range(model.n_levels - 1, 0, -1):
-        send = parts[d] if ups is None else parts[d] + ups[d]
-        parts[d - 1] = parts[d - 1].index_add(-2, model.level_parent[d], send)
-    return from_levels(model, parts, -2)
 
 
 def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ._checks import as_state, as_vector
 from .model import JointType, Model
-from .spatial import A_inv_vec, cross_motion, rot, skew, so3_exp
+from .spatial import A_inv_vec, A_vec, cross_motion, rot, skew, so3_exp
 
 
 class Kinematics(NamedTuple):
@@ -97,6 +97,28 @@ def from_levels(model: Model, parts: list[Tensor], dim: int) -> Tensor:
     if not model.level_order_is_identity:
         x = x.index_select(dim, model.level_order_inv)
     return x
+
+
+def subtree_sum(model: Model, x: Tensor, dim: int, x_up: Tensor | None = None) -> Tensor:
+    """``y_j = x_j + sum_{k in C(j)} (y_k + x_up_k)``: sums of a per-link tensor over subtrees.
+
+    ``x`` (and ``x_up``, a term each link adds only to its ancestors) have the links along
+    ``dim``; level-by-level backward accumulation, one Python iteration per tree depth (as
+    eq. 38).  Returns a tensor of the shape of ``x``.
+    """
+    parts = to_levels(model, x, dim)
+    ups = None if x_up is None else to_levels(model, x_up, dim)
+    for d in range(model.n_levels - 1, 0, -1):
+        send = parts[d] if ups is None else parts[d] + ups[d]
+        parts[d - 1] = parts[d - 1].index_add(dim, model.level_parent[d], send)
+    return from_levels(model, parts, dim)
+
+
+def world_axes(model: Model, kin: Kinematics) -> Tensor:
+    """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
+    world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block."""
+    dl = model.dof_link
+    return A_vec(kin.R[..., dl, :, :], kin.p[..., dl, :], model.K_dof)
 
 
 def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None
@@ -203,4 +225,4 @@ def base_acceleration(model: Model, gravity) -> Tensor | None:
 
 
 __all__ = ["Kinematics", "FrameMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms"]
+           "joint_transforms", "subtree_sum", "world_axes"]

@@ -1,0 +1,167 @@
+"""Inertial-parameter regressors: parameters vs Inertia.toDynamicParameters, the torque
+regressor vs computeJointTorqueRegressor, Y pi == inverse dynamics (torques and joint
+wrenches), Y == autograd of inverse dynamics w.r.t. pi, the 6x10 link block; shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import robots as rb
+import torch
+from torch.func import jacfwd
+
+from torchcmtm import inverse_dynamics
+from torchcmtm.regressor import (
+    inertia_from_parameters,
+    inertial_parameters,
+    joint_torque_regressor,
+    joint_wrench_regressor,
+    link_regressor,
+)
+from torchcmtm.spatial import inertia_matrix, motion_cross, so3_exp
+
+F64 = torch.float64
+ROBOTS = ["panda", "solo12", "talos_reduced"]
+
+
+def close(a, b, tol: float) -> None:
+    err = rb.rel_err(a, b)
+    assert err <= tol, f"relative error {err:.3e} > {tol:.1e}"
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_parameters_match_to_dynamic_parameters(name):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    ref = np.concatenate([pm.inertias[i].toDynamicParameters() for i in range(1, pm.njoints)])
+    close(inertial_parameters(model), ref, 1e-15)
+
+
+def test_inertia_from_parameters_round_trip():
+    model = rb.torch_model("talos_reduced")
+    m, c, inertia = inertia_from_parameters(inertial_parameters(model))
+    close(m, model.mass, 0)
+    close(c, model.com, 1e-15)
+    close(inertia, model.inertia, 1e-14)
+    # a massless link: com 0, the inertia about the origin is returned as it is
+    pi = torch.zeros(2, 10, dtype=F64)
+    pi[:, 4], pi[:, 6], pi[:, 9] = 1.0, 2.0, 3.0
+    m, c, inertia = inertia_from_parameters(pi.flatten())
+    assert torch.equal(c, torch.zeros(2, 3, dtype=F64))
+    close(inertia, torch.diag(torch.tensor([1.0, 2.0, 3.0], dtype=F64)).expand(2, 3, 3), 0)
+    with pytest.raises(ValueError, match="10 L"):
+        inertia_from_parameters(torch.zeros(7, dtype=F64))
+
+
+def test_link_regressor_is_the_rigid_body_equation():
+    """Phi(v, vd) pi == M vd - [v .]^T M v (eq. 13) for random bodies and motions."""
+    g = torch.Generator().manual_seed(0)
+    n = 20
+    v, vd = (torch.randn(n, 6, generator=g, dtype=F64) for _ in range(2))
+    m = torch.rand(n, generator=g, dtype=F64) + 0.5
+    c = torch.randn(n, 3, generator=g, dtype=F64)
+    A = torch.randn(n, 3, 3, generator=g, dtype=F64)
+    Ic = A @ A.mT
+    M = inertia_matrix(m, c, Ic)
+    f = (M @ vd[..., None] - motion_cross(v).mT @ M @ v[..., None])[..., 0]
+    pi = inertial_parameters(_FakeModel(m, c, Ic))                  # (n, 10)
+    close((link_regressor(v, vd) @ pi[..., None])[..., 0], f, 1e-14)
+
+
+class _FakeModel:
+    """Just the inertia attributes that :func:`inertial_parameters` reads."""
+
+    def __init__(self, mass, com, inertia):
+        self.mass, self.com, self.inertia = mass[:, None], com[:, None], inertia[:, None]
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_torque_regressor_matches_pinocchio(name):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    for seed in range(2):
+        q, qd, qdd = rb.random_state(model, seed)
+        ref = pin.computeJointTorqueRegressor(pm, pm.createData(), rb.pin_config(model, q),
+                                              rb.np64(qd), rb.np64(qdd))
+        close(joint_torque_regressor(model, q, qd, qdd), ref, 1e-14)
+
+
+@pytest.mark.parametrize("gravity", [(0.0, 0.0, -9.81), (1.0, -2.0, -8.0), None],
+                         ids=["default", "tilted", "none"])
+@pytest.mark.parametrize("name", ROBOTS + list(rb.TREES))
+def test_regressors_times_parameters_are_inverse_dynamics(name, gravity):
+    model = rb.torch_model(name) if name in ROBOTS else rb.tree(name, seed=2)[2]
+    q, qd, qdd = rb.random_state(model, 3, batch=(2,))
+    pi = inertial_parameters(model)
+    dyn = inverse_dynamics(model, q, qd, qdd, gravity=gravity)
+    close(joint_torque_regressor(model, q, qd, qdd, gravity) @ pi, dyn.tau, 1e-13)
+    close(joint_wrench_regressor(model, q, qd, qdd, gravity) @ pi, dyn.f_joint, 1e-13)
+
+
+@pytest.mark.parametrize("name", ["floating_branched", "branched_mixed"])
+def test_regressors_are_autograd_of_inverse_dynamics(name):
+    """ID is linear in pi, so jacfwd w.r.t. pi (through the model's mass, com, inertia) is Y."""
+    _, _, model = rb.tree(name, seed=4)
+    q, qd, qdd = rb.random_state(model, 5)
+    pi = inertial_parameters(model)
+
+    def dynamics(p):
+        m, c, inertia = inertia_from_parameters(p)
+        dyn = inverse_dynamics(model.replace(mass=m, com=c, inertia=inertia), q, qd, qdd)
+        return dyn.tau, dyn.f_joint
+
+    d_tau, d_f = jacfwd(dynamics)(pi)
+    close(joint_torque_regressor(model, q, qd, qdd), d_tau, 1e-12)
+    close(joint_wrench_regressor(model, q, qd, qdd), d_f, 1e-12)
+
+
+def test_torque_rows_are_joint_axes_times_wrench_rows():
+    """tau = K^T f_joint row by row (eq. 39): Y[r] = K_r^T Y_f[link(r)]."""
+    _, _, model = rb.tree("floating_branched", seed=6)
+    q, qd, qdd = rb.random_state(model, 7)
+    Y = joint_torque_regressor(model, q, qd, qdd)
+    Yf = joint_wrench_regressor(model, q, qd, qdd)
+    ref = (model.K_dof[:, None, :] @ Yf[model.dof_link])[:, 0]
+    close(Y, ref, 1e-14)
+    # a link's parameters never act on the joints below it
+    for r in range(model.nv):
+        for k in range(model.n_links):
+            if not model.ancestors[k, int(model.dof_link[r])]:
+                assert torch.all(Y[r, 10 * k:10 * k + 10] == 0)
+
+
+def test_batch_shapes_and_float32():
+    model = rb.torch_model("solo12")
+    q, qd, qdd = rb.random_state(model, 8, batch=(2, 3))
+    Y = joint_torque_regressor(model, q, qd, qdd)
+    Yf = joint_wrench_regressor(model, q, qd, qdd)
+    assert Y.shape == (2, 3, model.nv, 10 * model.n_links)
+    assert Yf.shape == (2, 3, model.n_links, 6, 10 * model.n_links)
+    close(Y[1, 2], joint_torque_regressor(model, q[1, 2], qd[1, 2], qdd[1, 2]), 0)
+    close(Yf[0, 1], joint_wrench_regressor(model, q[0, 1], qd[0, 1], qdd[0, 1]), 0)
+    Y32 = joint_torque_regressor(model.to(torch.float32), q.float(), qd.float(), qdd.float())
+    assert Y32.dtype == torch.float32
+    close(Y32, Y, 1e-5)
+    # batched model parameters (many robots): pi (*Bm, 10 L)
+    scaled = model.replace(mass=model.mass * torch.tensor([[1.0], [2.0]], dtype=F64))
+    assert inertial_parameters(scaled).shape == (2, 10 * model.n_links)
+
+
+def test_rotated_link_regressor_is_equivariant():
+    """The world block A^{-T} Phi(v, vd) pi is frame independent: rotating the body and its
+    motion together rotates the force (a check on the 6x10 block's structure)."""
+    g = torch.Generator().manual_seed(9)
+    v, vd = torch.randn(6, generator=g, dtype=F64), torch.randn(6, generator=g, dtype=F64)
+    R = so3_exp(torch.randn(3, generator=g, dtype=F64))
+    m = torch.tensor(1.3, dtype=F64)
+    c = torch.randn(3, generator=g, dtype=F64)
+    A = torch.randn(3, 3, generator=g, dtype=F64)
+    Ic = A @ A.T
+    pi = inertial_parameters(_FakeModel(m[None], c[None], Ic[None]))[0]
+    pi_rot = inertial_parameters(_FakeModel(m[None], (R @ c)[None], (R @ Ic @ R.T)[None]))[0]
+
+    def rot6(x):
+        return torch.cat((R @ x[:3], R @ x[3:]))
+
+    f = link_regressor(v, vd) @ pi
+    f_rot = link_regressor(rot6(v), rot6(vd)) @ pi_rot
+    close(f_rot, rot6(f), 1e-14)

@@ -1,0 +1,422 @@
+"""Forward dynamics: mass matrix vs crba, FD vs aba, derivatives vs computeABADerivatives and
+autograd (both coordinate choices), the analytical-backward layer (gradcheck, parameters,
+gravity, f_ext), the group update vs pinocchio.integrate, and semi-implicit Euler rollouts
+(energy on a double pendulum, the same scheme driven by Pinocchio)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import robots as rb
+import torch
+from torch.func import jacfwd, jacrev
+
+from torchcmtm import (
+    ModelBuilder,
+    coordinate_jet,
+    inverse_dynamics,
+    torque_jacobian,
+    velocity_from_qdot,
+)
+from torchcmtm.centroidal import center_of_mass
+from torchcmtm.layers import ModelModule
+from torchcmtm.simulation import (
+    ForwardDynamics,
+    forward_dynamics,
+    forward_dynamics_ad,
+    forward_dynamics_derivatives,
+    integrate,
+    mass_matrix,
+    rollout,
+)
+
+F64 = torch.float64
+ROBOTS = ["panda", "solo12", "talos_reduced"]
+
+
+def close(a, b, tol: float) -> None:
+    err = rb.rel_err(a, b)
+    assert err <= tol, f"relative error {err:.3e} > {tol:.1e}"
+
+
+def sym(M) -> np.ndarray:
+    """Pinocchio fills the upper triangle of M / Minv only."""
+    M = np.array(M, copy=True)
+    return np.triu(M) + np.triu(M, 1).T
+
+
+def wrenches(model, seed: int, batch=()) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return 5 * torch.randn(batch + (model.n_links, 6), generator=g, dtype=F64)
+
+
+def qdot_of(model, q, qd, qdd=None):
+    """Coordinate rates (qdot, qddot) of the library state (q, psi, psidot)."""
+    qdd = torch.zeros_like(qd) if qdd is None else qdd
+    jet = coordinate_jet(model, q, qd, qdd)
+    if jet is None:
+        return qd, qdd
+    return qd.index_copy(-1, jet.dofs, jet.qdot), qdd.index_copy(-1, jet.dofs, jet.qddot)
+
+
+# --------------------------------------------------------------------------- vs Pinocchio
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_mass_matrix_matches_crba(name):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    for seed in range(2):
+        q, _, _ = rb.random_state(model, seed)
+        M = mass_matrix(model, q)
+        close(M, sym(pin.crba(pm, pm.createData(), rb.pin_config(model, q))), 1e-14)
+        assert torch.equal(M, M.mT)
+        close(M, torque_jacobian(model, q, *rb.random_state(model, seed)[1:]).dqdd, 1e-14)
+
+
+@pytest.mark.parametrize("name", list(rb.TREES))
+def test_mass_matrix_random_trees(name):
+    built, pm, converted = rb.tree(name, seed=1)
+    q, _, _ = rb.random_state(built, 2)
+    ref = sym(pin.crba(pm, pm.createData(), rb.pin_config(built, q)))
+    for model in (built, converted):
+        close(mass_matrix(model, q), ref, 1e-14)
+
+
+@pytest.mark.parametrize("with_fext", [False, True], ids=["no_fext", "fext"])
+@pytest.mark.parametrize("name", ROBOTS)
+def test_forward_dynamics_matches_aba(name, with_fext):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    for seed in range(2):
+        q, qd, tau = rb.random_state(model, 10 + seed)
+        f = wrenches(model, seed) if with_fext else None
+        args = (pm, pm.createData(), rb.pin_config(model, q), rb.np64(qd), rb.np64(tau))
+        ref = pin.aba(*args, rb.pin_forces(f)) if with_fext else pin.aba(*args)
+        close(forward_dynamics(model, q, qd, tau, f_ext=f), ref, 1e-12)
+
+
+@pytest.mark.parametrize("name", list(rb.TREES))
+def test_forward_dynamics_inverts_inverse_dynamics(name):
+    _, _, model = rb.tree(name, seed=3)
+    q, qd, qdd = rb.random_state(model, 4, batch=(3,))
+    g = (0.5, -1.0, -9.0)
+    tau = inverse_dynamics(model, q, qd, qdd, gravity=g).tau
+    close(forward_dynamics(model, q, qd, tau, gravity=g), qdd, 1e-12)
+    tau0 = inverse_dynamics(model, q, qd, qdd, gravity=None).tau
+    close(forward_dynamics(model, q, qd, tau0, gravity=None), qdd, 1e-12)
+    assert rb.rel_err(forward_dynamics(model, q, qd, tau0), qdd) > 1e-2
+
+
+@pytest.mark.parametrize("with_fext", [False, True], ids=["no_fext", "fext"])
+@pytest.mark.parametrize("name", ROBOTS)
+def test_derivatives_match_compute_aba_derivatives(name, with_fext):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    q, qd, tau = rb.random_state(model, 20)
+    f = wrenches(model, 21) if with_fext else None
+    data = pm.createData()
+    args = (pm, data, rb.pin_config(model, q), rb.np64(qd), rb.np64(tau))
+    if with_fext:
+        pin.computeABADerivatives(*args, rb.pin_forces(f))
+    else:
+        pin.computeABADerivatives(*args)
+    d = forward_dynamics_derivatives(model, q, qd, tau, f_ext=f)
+    close(d.qdd, forward_dynamics(model, q, qd, tau, f_ext=f), 0)
+    close(d.dq, data.ddq_dq, 1e-12)
+    close(d.dqd, data.ddq_dv, 1e-12)
+    close(d.dtau, sym(data.Minv), 1e-13)
+
+
+# --------------------------------------------------------------------------- vs autograd
+
+
+@pytest.mark.parametrize("name", ["floating_branched", "serial_spherical", "branched_mixed"])
+def test_tangent_derivatives_match_autograd(name):
+    """d psidot / (d theta, d psi, tau) = jacfwd of FD(q (+) d theta, psi + d psi, tau)."""
+    _, _, model = rb.tree(name, seed=5)
+    q, qd, tau = rb.random_state(model, 6)
+    f = wrenches(model, 7)
+    z = torch.zeros(model.nv, dtype=F64)
+
+    def fd(dth, dpsi, dtau):
+        return forward_dynamics(model, integrate(model, q, dth), qd + dpsi, tau + dtau, f_ext=f)
+
+    ref = jacfwd(fd, argnums=(0, 1, 2))(z, z, z)
+    d = forward_dynamics_derivatives(model, q, qd, tau, f_ext=f)
+    for got, want in zip(d[1:], ref):
+        close(got, want, 1e-12)
+
+
+@pytest.mark.parametrize("name", ["floating_branched", "serial_spherical"])
+def test_q_coordinate_derivatives_match_autograd(name):
+    """coords="q": d qddot / d(q, qdot, tau) of qddot(q, qdot, tau), by jacrev."""
+    _, _, model = rb.tree(name, seed=8)
+    q, qd, tau = rb.random_state(model, 9)
+    qdot, _ = qdot_of(model, q, qd)
+
+    def qddot(q_, qdot_, tau_):
+        psi = velocity_from_qdot(model, q_, qdot_, torch.zeros_like(qdot_))[0]
+        psid = forward_dynamics(model, q_, psi, tau_)
+        return qdot_of(model, q_, psi, psid)[1]
+
+    ref = jacrev(qddot, argnums=(0, 1, 2))(q, qdot, tau)
+    d = forward_dynamics_derivatives(model, q, qd, tau, coords="q")
+    close(d.qdd, qddot(q, qdot, tau), 1e-14)
+    assert rb.rel_err(d.qdd, forward_dynamics(model, q, qd, tau)) > 1e-3   # differs: spherical
+    for got, want in zip(d[1:], ref):
+        close(got, want, 1e-12)
+
+
+def test_coordinate_choices_agree_without_multi_dof_joints():
+    model = rb.torch_model("panda")
+    q, qd, tau = rb.random_state(model, 11)
+    a = forward_dynamics_derivatives(model, q, qd, tau)
+    b = forward_dynamics_derivatives(model, q, qd, tau, coords="q")
+    for x, y in zip(a, b):
+        close(x, y, 1e-15)
+
+
+# --------------------------------------------------------------------------- shapes, dtypes
+
+
+def test_batch_shapes_and_broadcasting():
+    model = rb.torch_model("solo12")
+    q, qd, tau = rb.random_state(model, 12, batch=(2, 3))
+    out = forward_dynamics(model, q, qd, tau)
+    assert out.shape == (2, 3, model.nv)
+    d = forward_dynamics_derivatives(model, q[0], qd[0], tau[0])
+    assert d.dq.shape == d.dqd.shape == d.dtau.shape == (3, model.nv, model.nv)
+    for i in range(2):
+        for j in range(3):
+            close(out[i, j], forward_dynamics(model, q[i, j], qd[i, j], tau[i, j]), 1e-15)
+            if i == 0:
+                close(d.dq[j], forward_dynamics_derivatives(model, q[0, j], qd[0, j],
+                                                            tau[0, j]).dq, 1e-15)
+    # one state, many torques: tau broadcasts against q
+    many = forward_dynamics(model, q[0, 0], qd[0, 0], tau)
+    assert many.shape == (2, 3, model.nv)
+    close(many[1, 2], forward_dynamics(model, q[0, 0], qd[0, 0], tau[1, 2]), 1e-15)
+    assert mass_matrix(model, q).shape == (2, 3, model.nv, model.nv)
+
+
+def test_float32_smoke():
+    model = rb.torch_model("talos_reduced")
+    m32 = model.to(torch.float32)
+    q, qd, tau = rb.random_state(model, 13)
+    out = forward_dynamics(m32, q.float(), qd.float(), tau.float())
+    assert out.dtype == torch.float32
+    close(out, forward_dynamics(model, q, qd, tau), 1e-3)
+    d = forward_dynamics_derivatives(m32, q.float(), qd.float(), tau.float())
+    assert d.dq.dtype == torch.float32 and torch.isfinite(d.dq).all()
+
+
+def test_argument_errors():
+    model = rb.torch_model("panda")
+    q, qd, tau = rb.random_state(model, 14)
+    with pytest.raises(ValueError, match="tau"):
+        forward_dynamics(model, q, qd, tau[:-1])
+    with pytest.raises(TypeError, match="tau"):
+        forward_dynamics(model, q, qd, tau.float())
+    with pytest.raises(ValueError, match="coords"):
+        forward_dynamics_derivatives(model, q, qd, tau, coords="world")
+    with pytest.raises(ValueError, match="n_steps"):
+        rollout(model, q, qd, lambda k, q, qd: tau, 1e-3)
+    with pytest.raises(ValueError, match="tau"):
+        rollout(model, q, qd, tau, 1e-3)                 # no time dimension
+
+
+# --------------------------------------------------------------------------- layer
+
+
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_layer_gradcheck(coords):
+    _, _, model = rb.tree("floating_serial", seed=15)
+    q, qd, tau = rb.random_state(model, 16, batch=(2,))
+    inputs = tuple(x.clone().requires_grad_() for x in (q, qd, tau))
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: forward_dynamics_ad(model, a, b, c, coords=coords), inputs,
+        fast_mode=True)
+
+
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_layer_gradients_equal_plain_autograd(coords):
+    """All inputs at once: q, qd, tau, gravity, f_ext and the model parameters.
+
+    Rotations and inertia tensors are compared on their meaningful directions: the tangent
+    of SO(3) (skew part of R^T G) and symmetric perturbations (G + G^T).
+    """
+    _, _, base = rb.tree("floating_branched", seed=17)
+    q, qd, tau = (x.requires_grad_() for x in rb.random_state(base, 18, batch=(2,)))
+    f = wrenches(base, 19, batch=(2,)).requires_grad_()
+    grav = torch.tensor([0.3, -0.2, -9.7], dtype=F64, requires_grad=True)
+    params = {k: v.clone().requires_grad_() for k, v in base.parameters().items()}
+    model = base.replace(**params)
+    w = torch.randn(2, model.nv, generator=torch.Generator().manual_seed(0), dtype=F64)
+    xs = (q, qd, tau, f, grav, *params.values())
+    got, want = (torch.autograd.grad((w * forward_dynamics_ad(
+        model, q, qd, tau, grav, f, coords, analytical)).sum(), xs)
+        for analytical in (True, False))
+    names = ("q", "qd", "tau", "f_ext", "gravity", *params)
+    R = base.R_off
+    for name, a, b in zip(names, got, want):
+        if name == "R_off":
+            a, b = R.mT @ a, R.mT @ b
+            a, b = a - a.mT, b - b.mT
+        elif name == "inertia":
+            a, b = a + a.mT, b + b.mT
+        assert rb.rel_err(a, b) <= 1e-12, name
+
+
+def test_layer_double_backward():
+    _, _, model = rb.tree("floating_serial", seed=20)
+    q, qd, tau = (x.requires_grad_() for x in rb.random_state(model, 21))
+    out = []
+    for analytical in (True, False):
+        y = forward_dynamics_ad(model, q, qd, tau, analytical_grad=analytical)
+        g = torch.autograd.grad(y.square().sum(), (q, qd), create_graph=True)
+        out.append(torch.autograd.grad(g[0].sum() + g[1].sum(), (q, tau)))
+    for a, b in zip(*out):
+        close(a, b, 1e-11)
+
+
+def test_layer_under_torch_func():
+    """jacrev of the layer is the analytical Jacobian (q chained through J); vmap(grad)."""
+    _, _, model = rb.tree("floating_serial", seed=24)
+    q, qd, tau = rb.random_state(model, 25, batch=(3,))
+    J = jacrev(lambda a, b: forward_dynamics_ad(model, a, qd[0], b), argnums=(0, 1))(q[0],
+                                                                                   tau[0])
+    d = forward_dynamics_derivatives(model, q[0], qd[0], tau[0])
+    jet = coordinate_jet(model, q[0], qd[0], d.qdd)
+    dq = d.dq.index_copy(-1, jet.dofs, d.dq[:, jet.dofs] @ jet.J)
+    close(J[0], dq, 1e-13)
+    close(J[1], d.dtau, 1e-14)
+
+    def loss(analytical):
+        return lambda a, b, c: forward_dynamics_ad(model, a, b, c,
+                                                   analytical_grad=analytical).square().sum()
+
+    got = torch.func.vmap(torch.func.grad(loss(True), argnums=(0, 1, 2)))(q, qd, tau)
+    want = torch.func.vmap(torch.func.grad(loss(False), argnums=(0, 1, 2)))(q, qd, tau)
+    for a, b in zip(got, want):
+        close(a, b, 1e-12)
+
+
+def test_module_with_learnable_inertia():
+    _, _, model = rb.tree("branched_mixed", seed=22)
+    layer = ForwardDynamics(ModelModule(model, learnable=("mass", "inertia")))
+    q, qd, tau = rb.random_state(model, 23, batch=(4,))
+    out = layer(q, qd, tau)
+    close(out.detach(), forward_dynamics(model, q, qd, tau), 1e-15)
+    out.square().sum().backward()
+    mass, inertia = model.mass.clone().requires_grad_(), model.inertia.clone().requires_grad_()
+    ref = forward_dynamics(model.replace(mass=mass, inertia=inertia), q, qd, tau)
+    ref_g = torch.autograd.grad(ref.square().sum(), (mass, inertia))
+    close(layer.robot.mass.grad, ref_g[0], 1e-12)
+    # only symmetric perturbations of the inertia tensor are meaningful (see the docs)
+    close(layer.robot.inertia.grad + layer.robot.inertia.grad.mT, ref_g[1] + ref_g[1].mT, 1e-12)
+    assert "coords='tangent'" in repr(layer)
+
+
+# --------------------------------------------------------------------------- integration
+
+
+@pytest.mark.parametrize("name", ["solo12", "talos_reduced"])
+def test_integrate_matches_pinocchio(name):
+    pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    for seed in range(3):
+        q, v, _ = rb.random_state(model, 24 + seed, max_angle=2.5)
+        ref = pin.integrate(pm, rb.pin_config(model, q), 0.7 * rb.np64(v))
+        close(integrate(model, q, 0.7 * v), model.q_from_pinocchio(torch.tensor(ref)), 1e-14)
+
+
+def test_integrate_spherical_composes_rotations():
+    _, _, model = rb.tree("serial_spherical", seed=27)
+    q, v, _ = rb.random_state(model, 28, batch=(5,))
+    from torchcmtm.spatial import so3_exp
+
+    out = integrate(model, q, v)
+    for k in range(model.n_links):
+        sl = slice(3 * k, 3 * k + 3)
+        close(so3_exp(out[..., sl]), so3_exp(q[..., sl]) @ so3_exp(v[..., sl]), 1e-14)
+
+
+def _double_pendulum():
+    b = ModelBuilder(name="double_pendulum")
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute", axis=(0, 1, 0), mass=1.0, com=(0, 0, -0.5),
+                inertia=torch.eye(3, dtype=F64) * 1e-2)
+    b.add_joint("j2", "l1", "l2", "revolute", axis=(0, 1, 0), p=(0, 0, -1.0), mass=0.7,
+                com=(0, 0, -0.4), inertia=torch.eye(3, dtype=F64) * 5e-3)
+    return b.build()
+
+
+def _energy(model, q, qd, g=9.81):
+    M = mass_matrix(model, q)
+    kinetic = 0.5 * (qd[..., None, :] @ M @ qd[..., :, None])[..., 0, 0]
+    return kinetic + model.mass.sum() * g * center_of_mass(model, q)[..., 2]
+
+
+def test_rollout_energy_of_a_double_pendulum_stays_bounded():
+    """Symplectic Euler keeps the energy error at O(dt); explicit Euler's grows far larger."""
+    model = _double_pendulum()
+    q0 = torch.tensor([[0.5, -0.3], [0.8, 0.3], [0.3, 0.6]], dtype=F64)
+    qd0 = torch.tensor([[0.0, 0.0], [0.5, -0.5], [0.0, 1.0]], dtype=F64)
+    dt, steps = 5e-3, 400                                  # 2 s, about one swing period
+    tau = torch.zeros(3, steps, 2, dtype=F64)
+    traj = rollout(model, q0, qd0, tau, dt)
+    assert traj.q.shape == (3, steps + 1, 2) and traj.qdd.shape == (3, steps, 2)
+    E = _energy(model, traj.q, traj.qd)
+    err = (E - E[:, :1]).abs().amax(-1)
+    scale = 9.81 * float(model.mass.sum())                 # m g l, l = 1
+    assert (err < 0.006 * scale).all(), err
+    q, qd, qs, qds = q0, qd0, [q0], [qd0]
+    for _ in range(steps):
+        q, qd = q + dt * qd, qd + dt * forward_dynamics(model, q, qd, tau[:, 0])
+        qs.append(q)
+        qds.append(qd)
+    E_explicit = _energy(model, torch.stack(qs, -2), torch.stack(qds, -2))
+    err_explicit = (E_explicit - E[:, :1]).abs().amax(-1)
+    assert (err_explicit > 5 * err).all(), (err, err_explicit)
+
+
+def test_rollout_matches_pinocchio_scheme():
+    """The same semi-implicit scheme with pin.aba and pin.integrate (free-flyer solo12)."""
+    pm, model = rb.cached_pin_model("solo12"), rb.torch_model("solo12")
+    q0, qd0, _ = rb.random_state(model, 29)
+    g = torch.Generator().manual_seed(30)
+    steps, dt = 40, 5e-3
+    tau = torch.randn(steps, model.nv, generator=g, dtype=F64)
+    traj = rollout(model, q0, qd0, tau, dt)
+    data = pm.createData()
+    qp, v = rb.pin_config(model, q0), rb.np64(qd0)
+    for k in range(steps):
+        a = pin.aba(pm, data, qp, v, rb.np64(tau[k]))
+        v = v + dt * a
+        qp = pin.integrate(pm, qp, dt * v)
+        close(traj.qdd[k], a, 1e-11)
+    close(traj.q[-1], model.q_from_pinocchio(torch.tensor(qp)), 1e-12)
+    close(traj.qd[-1], v, 1e-11)
+
+
+def test_rollout_controller_and_gradients():
+    """A callable PD controller; gradients through the rollout with both backwards."""
+    model = _double_pendulum()
+    gains = torch.tensor([20.0, 5.0], dtype=F64, requires_grad=True)
+    q0 = torch.tensor([0.4, -0.2], dtype=F64, requires_grad=True)
+    qd0 = torch.zeros(2, dtype=F64)
+
+    def pd(k, q, qd):
+        return -gains[0] * q - gains[1] * qd
+
+    out = []
+    for analytical in (True, False):
+        traj = rollout(model, q0, qd0, pd, 1e-2, n_steps=30, analytical_grad=analytical)
+        loss = traj.q[-1].square().sum()
+        out.append((loss.detach(), *torch.autograd.grad(loss, (gains, q0))))
+    close(out[0][0], out[1][0], 1e-15)
+    for a, b in zip(out[0][1:], out[1][1:]):
+        close(a, b, 1e-11)
+    empty = rollout(model, q0, qd0, torch.zeros(0, 2, dtype=F64), 1e-2)
+    assert empty.q.shape == (1, 2) and empty.qdd.shape == (0, 2)
+    assert math.isfinite(float(out[0][0]))

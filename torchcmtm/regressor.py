@@ -1,0 +1,153 @@
+"""Inertial-parameter regressors: ``tau = Y(q, qd, qdd) pi`` and ``f_joint = Y_f pi``.
+
+The rigid-body equation (13), ``f = M vd - [v .]^T M v``, is linear in the ten inertial
+parameters of the link about its frame origin (Pinocchio's ``Inertia.toDynamicParameters``
+order)
+
+    pi = [m, m c_x, m c_y, m c_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz],
+    I = I_c + m [c x]^T [c x]           (the inertia tensor about the link origin),
+
+because ``M = [[m E, -[h x]], [[h x], I]]`` with ``h = m c`` (eq. 11).  Writing
+``v = [u; w]``, ``vd = [a; wd]`` (local, ``vd`` with the base acceleration ``[-g; 0]``) and
+``beta = a + w x u``:
+
+    f = [ beta m + ([wd x] + [w x]^2) h ;
+          -[beta x] h + (L(wd) + [w x] L(w)) [I_xx .. I_zz] ] = Phi(v, vd) pi,
+
+with ``L(x)`` the 3x6 matrix such that ``I x = L(x) [I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]``.
+The joint wrenches of eq. (38) sum the link forces of a subtree,
+``f_j^{p(j)} = sum_{k in C^(j)} (A_k^j)^{-T} f_k`` with ``(A_k^j)^{-T} = A_j^T A_k^{-T}``,
+and the torques are ``tau_r = K_r^T f_{link(r)}^{p} = a_r^T A_j^{-T} f_j^{p}`` (eq. 39) with the
+world axes ``a_r``.  Both regressors are therefore assembled from world-frame blocks
+``A_k^{-T} Phi_k`` and the ancestor table, without a recursion.  Parameters of link k occupy
+columns ``10 k .. 10 k + 9`` (model order, Pinocchio's joint order).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._checks import as_state
+from .dynamics import GRAVITY
+from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
+from .model import Model
+from .spatial import apply_A_invT, apply_A_T, skew
+
+
+def _sym_map(x: Tensor) -> Tensor:
+    """``L(x)`` (*, 3, 6): ``I x = L(x) [I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]``. x (*, 3)."""
+    x1, x2, x3 = x.unbind(-1)
+    z = torch.zeros_like(x1)
+    return torch.stack((x1, x2, z, x3, z, z,
+                        z, x1, x2, z, x3, z,
+                        z, z, z, x1, x2, x3), dim=-1).unflatten(-1, (3, 6))
+
+
+def link_regressor(v: Tensor, vd: Tensor) -> Tensor:
+    """``Phi(v, vd)`` (*, 6, 10) with ``M vd - [v .]^T M v = Phi pi`` (eq. 13).
+
+    v, vd (*, 6): local twist and its derivative (include the base acceleration ``[-g; 0]``
+    in vd for gravity); pi in the order of the module doc, about the frame origin.
+    """
+    u, w, a, wd = v[..., :3], v[..., 3:], vd[..., :3], vd[..., 3:]
+    W = skew(w)
+    beta = a + (W @ u[..., None])[..., 0]
+    Bx = skew(beta)
+    zeros3 = torch.zeros_like(Bx)
+    lin = torch.cat((beta[..., None], skew(wd) + W @ W,
+                     torch.zeros(Bx.shape[:-1] + (6,), dtype=v.dtype, device=v.device)), -1)
+    ang = torch.cat((zeros3[..., :1], -Bx, _sym_map(wd) + W @ _sym_map(w)), -1)
+    return torch.cat((lin, ang), dim=-2)
+
+
+def inertial_parameters(model: Model) -> Tensor:
+    """The model's inertial parameters ``pi`` (*Bm, 10 L) in regressor order.
+
+    Per link ``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` with the inertia tensor about
+    the link origin ``I = I_c + m [c x]^T [c x]`` (Pinocchio's ``toDynamicParameters``).
+    """
+    m, c = model.mass, model.com
+    C = skew(c)
+    I = model.inertia + m[..., None, None] * (C.mT @ C)
+    six = torch.stack((I[..., 0, 0], I[..., 0, 1], I[..., 1, 1], I[..., 0, 2], I[..., 1, 2],
+                       I[..., 2, 2]), dim=-1)
+    return torch.cat((m[..., None], m[..., None] * c, six), dim=-1).flatten(-2)
+
+
+def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(mass (*, L), com (*, L, 3), inertia about the CoM (*, L, 3, 3))`` from pi (*, 10 L).
+
+    The inverse of :func:`inertial_parameters` (``model.replace(mass=..., com=...,
+    inertia=...)`` takes the result).  Links with ``m <= 0`` get ``com = 0`` and
+    ``inertia = I`` (about the origin).  Physical consistency is not checked.
+    """
+    if pi.shape[-1] % 10:
+        raise ValueError(f"pi must have shape (*, 10 L), got {tuple(pi.shape)}")
+    p = pi.unflatten(-1, (-1, 10))
+    m, h, s = p[..., 0], p[..., 1:4], p[..., 4:]
+    I = torch.stack((s[..., 0], s[..., 1], s[..., 3], s[..., 1], s[..., 2], s[..., 4],
+                     s[..., 3], s[..., 4], s[..., 5]), dim=-1).unflatten(-1, (3, 3))
+    pos = m > 0
+    safe = torch.where(pos, m, torch.ones_like(m))
+    c = torch.where(pos[..., None], h / safe[..., None], torch.zeros_like(h))
+    C = skew(c)
+    return m, c, I - m[..., None, None] * (C.mT @ C)
+
+
+def _world_link_regressors(model: Model, kin: Kinematics) -> Tensor:
+    """``A_k^{-T} Phi(v_k, vd_k)`` of every link, (*B, L, 6, 10), world frame."""
+    return apply_A_invT(kin.R, kin.p, link_regressor(kin.v, kin.vd))
+
+
+def _kinematics(model: Model, q, qd, qdd, gravity) -> Kinematics:
+    q, qd, qdd, _ = as_state(model, q, qd, qdd)
+    return kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
+
+
+def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
+                           qdd: Tensor | None = None, gravity=GRAVITY) -> Tensor:
+    """Joint-torque regressor ``Y (*B, nv, 10 L)``: ``tau = Y @ pi`` (eqs. 13, 38, 39).
+
+    ``Y[r, 10k:10k+10] = a_r^T A_k^{-T} Phi(v_k, vd_k)`` if link k is link(r) or one of its
+    descendants, else 0 (``a_r``: world axis of DoF r).  With ``pi =
+    inertial_parameters(model)``, ``Y @ pi`` equals ``inverse_dynamics(model, q, qd,
+    qdd, gravity).tau``; Y equals Pinocchio's ``computeJointTorqueRegressor``.
+
+    Args:
+        model, q, qd, qdd, gravity: as :func:`~torchcmtm.inverse_dynamics` (no external
+            wrenches: they enter as ``-K^T`` of their accumulated wrench, not through pi).
+    """
+    kin = _kinematics(model, q, qd, qdd, gravity)
+    Yw = _world_link_regressors(model, kin)                          # (*B, L, 6, 10)
+    a = world_axes(model, kin)                                 # (*B, nv, 6)
+    Y = torch.einsum("...rs,...ksc->...rkc", a, Yw)                  # (*B, nv, L, 10)
+    mask = model.ancestors.T[model.dof_link]                         # k in C^(link(r))
+    Y = torch.where(mask[:, :, None], Y, torch.zeros((), dtype=Y.dtype, device=Y.device))
+    return Y.flatten(-2)
+
+
+def joint_wrench_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
+                           qdd: Tensor | None = None, gravity=GRAVITY) -> Tensor:
+    """Joint-wrench regressor ``Y_f (*B, L, 6, 10 L)``: ``f_joint = Y_f @ pi`` (eq. 38).
+
+    ``Y_f[j, :, 10k:10k+10] = A_j^T A_k^{-T} Phi(v_k, vd_k)`` for k in the subtree of j,
+    else 0; each joint wrench ``f_j^{p(j)}`` in its link frame, as
+    ``inverse_dynamics(...).f_joint`` (Pinocchio's ``data.f``).
+    """
+    kin = _kinematics(model, q, qd, qdd, gravity)
+    Yw = _world_link_regressors(model, kin)                          # (*B, L, 6, 10)
+    cols = Yw.movedim(-3, -2).flatten(-2)                            # (*B, 6, 10 L)
+    mask = model.ancestors.T.repeat_interleave(10, dim=1)            # (L, 10 L): k in C^(j)
+    blocks = torch.where(mask[:, None, :], cols.unsqueeze(-3),
+                         torch.zeros((), dtype=cols.dtype, device=cols.device))
+    return apply_A_T(kin.R, kin.p, blocks)                           # A_j^T (world wrench)
+
+
+__all__ = [
+    "link_regressor",
+    "inertial_parameters",
+    "inertia_from_parameters",
+    "joint_torque_regressor",
+    "joint_wrench_regressor",
+]

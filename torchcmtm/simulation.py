@@ -1,0 +1,439 @@
+"""Forward dynamics ``qdd = M^{-1} (tau - b)``, its analytical derivatives, a layer, rollouts.
+
+The equation of motion of the tree is the inverse dynamics of eqs. (13), (38), (39),
+
+    tau = ID(q, psi, psidot) = M(q) psidot + b(q, psi),      b = ID(q, psi, 0),
+
+so the forward dynamics solves ``M psidot = tau - b`` by a batched Cholesky factorisation.
+The joint-space inertia ``M = d tau / d psidot`` is assembled in the CRBA way from the
+world-frame composite inertias ``M^^w_j = sum_{k in C^(j)} A_k^{-T} M_k A_k^{-1}`` (the first
+composite block of eqs. 97-98) and the world joint axes ``a_r = A_j K_r`` (the theta
+column of ``X_j S_j G_j``, eq. 57):
+
+    M[r, c] = a_r^T M^^w_{deeper(r, c)} a_c    if one of link(r), link(c) is an ancestor
+                                                 of the other (or they are equal), else 0.
+
+Differentiating ``ID(q, psi, FD(q, psi, tau)) = tau`` gives the forward-dynamics
+derivatives from the analytical torque Jacobian (eqs. 39, 78) at ``psidot = FD``:
+
+    d psidot / d theta = -M^{-1} d tau/d theta,   d psidot / d psi = -M^{-1} d tau/d psi,
+    d psidot / d tau   =  M^{-1},
+
+which is what Pinocchio's ``computeABADerivatives`` returns (``ddq_dq``, ``ddq_dv``,
+``Minv``).  With ``coords="q"`` the same implicit differentiation is done for the user's
+coordinates ``(q, qdot, qddot)`` with ``torque_jacobian(coords="q")`` (see
+:func:`forward_dynamics_derivatives`).
+
+:func:`rollout` integrates the dynamics with the semi-implicit (symplectic) Euler scheme on
+the joint group, :func:`integrate` being the group update ``q (+) v``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import _tensor, as_state
+from .dynamics import GRAVITY, inverse_dynamics, world_inertias
+from .jacobians import COORDS, coordinate_jet, torque_jacobian, velocity_from_qdot
+from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
+from .layers import PARAMS, ModelModule, _gravity_tensor, _robot, _with_params
+from .model import JointType, Model
+from .spatial import inertia_apply, so3_exp, so3_log, so3_right_jacobian
+
+# --- mass matrix ---------------------------------------------------------------------------
+
+
+def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
+    """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc)."""
+    m, h, Ibar = world_inertias(model, kin)
+    packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
+    dl = model.dof_link
+    mh, hh = packed[..., dl, 0], packed[..., dl, 1:4]
+    Ih = packed[..., dl, 4:].unflatten(-1, (3, 3))
+    a = world_axes(model, kin)
+    F = inertia_apply(mh, hh, Ih, a)                                 # M^^w_{link(r)} a_r
+    P = F @ a.mT                                                     # P[r, c] = F_r . a_c
+    zero = torch.zeros((), dtype=P.dtype, device=P.device)
+    M = torch.where(model.anc_dof, P, zero) + torch.where(model.desc_dof, P.mT, zero)
+    return 0.5 * (M + M.mT)                  # exactly symmetric (blocks of multi-DoF joints)
+
+
+def mass_matrix(model: Model, q: Tensor) -> Tensor:
+    """Joint-space inertia matrix ``M(q) = d tau / d qdd`` (*B, nv, nv), symmetric.
+
+    ``M[r, c] = a_r^T M^^w a_c`` with world composite inertias and world joint axes (CRBA);
+    only the link poses are computed.  Equals Pinocchio's ``crba`` (symmetrised) and
+    ``torque_jacobian(...).dqdd``.
+    """
+    q, _, _, _ = as_state(model, q)
+    return mass_matrix_from_kinematics(model, kinematics(model, q, None, None, None))
+
+
+# --- forward dynamics ----------------------------------------------------------------------
+
+
+def _check_coords(coords: str) -> None:
+    if coords not in COORDS:
+        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
+
+
+def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
+                 f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
+    q, qd, _, _ = as_state(model, q, qd)
+    tau = _tensor("tau", tau, model, model.nv)
+    dyn = inverse_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
+    # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
+    chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
+    chol = torch.where((info == 0)[..., None, None], chol, torch.nan)
+    qdd = torch.cholesky_solve((tau - dyn.tau)[..., None], chol)[..., 0]
+    return q, qd, qdd, chol
+
+
+def forward_dynamics(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+                     gravity=GRAVITY, f_ext: Tensor | None = None) -> Tensor:
+    """Joint accelerations ``qdd = M(q)^{-1} (tau - b(q, qd))`` of a batch of states.
+
+    Args:
+        model: the kinematic tree.
+        q: (*B, nq) joint coordinates; qd: (*B, nv) joint velocities psi (v layout, as
+            :func:`~torchcmtm.inverse_dynamics`), zeros if None.
+        tau: (*B, nv) joint torques/forces (a free root's six entries are the wrench on the
+            root in its local frame, as Pinocchio's).
+        gravity, f_ext: as :func:`~torchcmtm.inverse_dynamics` (f_ext: local link wrenches).
+
+    Returns:
+        qdd (*B, nv): ``psidot`` (v layout), such that ``inverse_dynamics(model, q, qd,
+        qdd).tau == tau``; equals ``pinocchio.aba(model, data, q, v, tau, fext)``.
+        ``b = inverse_dynamics(q, qd, 0).tau`` and ``M`` by :func:`mass_matrix`; the
+        solve is a batched Cholesky (``torch.linalg.cholesky_ex`` / ``cholesky_solve``).
+        States whose M is not positive definite (a DoF that moves no mass) give NaN.
+    """
+    return _solve_parts(model, q, qd, tau, gravity, f_ext)[2]
+
+
+class ForwardDynamicsDerivatives(NamedTuple):
+    """Forward dynamics and its derivatives.
+
+    qdd (*B, nv): the differentiated output: ``psidot`` (coords "tangent") or the
+        coordinate acceleration ``qddot`` (coords "q").
+    dq, dqd, dtau (*B, nv, nv): its derivatives w.r.t. (d theta | dq), (d psi | dqdot), tau.
+    """
+
+    qdd: Tensor
+    dq: Tensor
+    dqd: Tensor
+    dtau: Tensor
+
+
+def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
+                 f_ext: Tensor | None, coords: str) -> tuple[ForwardDynamicsDerivatives, Tensor,
+                                                             Tensor]:
+    """:class:`ForwardDynamicsDerivatives`, and the state's ``psi``, ``psidot``."""
+    _check_coords(coords)
+    q, qd, psidot, chol = _solve_parts(model, q, qd, tau, gravity, f_ext)
+    jac = torque_jacobian(model, q, qd, psidot, coords, gravity=gravity, f_ext=f_ext)
+    eye = torch.eye(model.nv, dtype=q.dtype, device=q.device)
+    Tinv = torch.cholesky_solve(eye.expand(chol.shape), chol)        # M^{-1}
+    out = psidot
+    if coords == "q":
+        jet = coordinate_jet(model, q, qd, psidot)
+        if jet is not None:
+            # d tau / d qddot = M J (J block-diagonal), so its inverse is J^{-1} M^{-1}
+            rows = torch.linalg.solve(jet.J, Tinv.index_select(-2, jet.dofs))
+            Tinv = Tinv.index_copy(-2, jet.dofs, rows)
+            out = _with_coordinate_rates(psidot, jet.dofs, jet.qddot)
+    der = ForwardDynamicsDerivatives(out, -Tinv @ jac.dq, -Tinv @ jac.dqd, Tinv)
+    return der, qd, psidot
+
+
+def _with_coordinate_rates(x: Tensor, dofs: Tensor, rates: Tensor) -> Tensor:
+    """``x`` (*B, nv) with the multi-DoF joints' entries ``dofs`` replaced by ``rates``."""
+    batch = torch.broadcast_shapes(x.shape[:-1], rates.shape[:-1])
+    return x.expand(batch + x.shape[-1:]).index_copy(-1, dofs,
+                                                     rates.expand(batch + rates.shape[-1:]))
+
+
+def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+                                 gravity=GRAVITY, f_ext: Tensor | None = None,
+                                 coords: str = "tangent") -> ForwardDynamicsDerivatives:
+    """Forward dynamics and its analytical derivatives w.r.t. (q, qd, tau).
+
+    From ``ID(q, psi, FD(q, psi, tau)) = tau`` with the torque Jacobian ``T`` of
+    :func:`~torchcmtm.torque_jacobian` at ``psidot = FD``:
+
+    * ``coords="tangent"``: derivatives of ``psidot`` w.r.t. ``(d theta, d psi, tau)``:
+      ``dq = -M^{-1} T_theta``, ``dqd = -M^{-1} T_psi``, ``dtau = M^{-1}`` (Pinocchio's
+      ``computeABADerivatives``: ``ddq_dq``, ``ddq_dv``, ``Minv``).
+    * ``coords="q"``: derivatives of the coordinate acceleration ``qddot(q, qdot, tau)``
+      w.r.t. ``(q, qdot, tau)``, where ``qdot`` is the time derivative of the
+      rotation-vector coordinates (``psi = J(q) qdot`` for spherical/free joints) and
+      ``tau = ID(q, psi(q, qdot), psidot(q, qdot, qddot))``:
+      ``dq = -T_qddot^{-1} T_q``, ``dqd = -T_qddot^{-1} T_qdot``, ``dtau = T_qddot^{-1}``
+      with ``T_qddot = M J`` (J: the jet map of :func:`~torchcmtm.coordinate_jet`).
+      Revolute/prismatic-only models give the same numbers in both choices.
+
+    Args:
+        model, q, qd, tau, gravity, f_ext: as :func:`forward_dynamics` (``qd`` is always the
+            v-layout psi; :func:`~torchcmtm.velocity_from_qdot` converts a qdot).
+        coords: ``"tangent"`` or ``"q"``.
+
+    Returns:
+        :class:`ForwardDynamicsDerivatives` ``(qdd, dq, dqd, dtau)``, the Jacobians
+        ``(*B, nv, nv)``; ``qdd`` is ``psidot`` ("tangent") or ``qddot`` ("q").
+    """
+    return _derivatives(model, q, qd, tau, gravity, f_ext, coords)[0]
+
+
+# --- layer with the analytical backward ----------------------------------------------------
+
+
+def _layer_output(model: Model, coords: str, q: Tensor, qd: Tensor, tau: Tensor,
+                  gravity: Tensor | None, f_ext: Tensor | None) -> Tensor:
+    """``psidot`` of (q, psi, tau), or with coords "q" ``qddot`` of (q, qdot, tau)."""
+    if coords == "tangent":
+        return forward_dynamics(model, q, qd, tau, gravity, f_ext)
+    psi = velocity_from_qdot(model, q, qd, torch.zeros_like(qd))[0]
+    psidot = forward_dynamics(model, q, psi, tau, gravity, f_ext)
+    jet = coordinate_jet(model, q, psi, psidot)
+    return psidot if jet is None else _with_coordinate_rates(psidot, jet.dofs, jet.qddot)
+
+
+class ForwardDynamicsFunction(torch.autograd.Function):
+    """Forward dynamics with the analytical vector-Jacobian product as backward.
+
+    ``apply(model, coords, q, qd, tau, gravity, f_ext, *params)`` (``params``: the model's
+    tensors in :data:`~torchcmtm.layers.PARAMS` order; use :func:`forward_dynamics_ad`).
+    With ``coords="tangent"`` the output is ``psidot(q, psi, tau)`` and the q gradient is
+    ``g^T (d psidot / d theta) J(q)`` (the rotation-vector input varies ``d theta = J dq``);
+    with ``coords="q"`` inputs are ``(q, qdot, tau)``, the output is ``qddot`` and the
+    Jacobians of :func:`forward_dynamics_derivatives` are used as they are.  The gradients
+    of gravity, f_ext and the model parameters follow from the implicit function theorem:
+    with ``lambda = g^T T_qddot^{-1}`` (= the tau gradient), they are the vector-Jacobian
+    product of ``-lambda`` with the inverse dynamics at the solution (``torch.func.vjp``).
+    The backward consists of differentiable operations (double backward works).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(model, coords, q, qd, tau, gravity, f_ext, *params):
+        return _layer_output(_with_params(model, params), coords, q, qd, tau, gravity, f_ext)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        model, coords, *tensors = inputs
+        ctx.save_for_backward(*tensors)
+        ctx.model, ctx.coords = model, coords
+
+    @staticmethod
+    def backward(ctx, grad):
+        q, qd, tau, gravity, f_ext, *params = ctx.saved_tensors
+        model, coords = _with_params(ctx.model, params), ctx.coords
+        need = ctx.needs_input_grad[2:]
+        psi = qd if coords == "tangent" else velocity_from_qdot(model, q, qd,
+                                                                torch.zeros_like(qd))[0]
+        der, psi, psidot = _derivatives(model, q, psi, tau, gravity, f_ext, coords)
+        g = grad.unsqueeze(-2)
+        lam = (g @ der.dtau).squeeze(-2)
+        gq = (g @ der.dq).squeeze(-2)
+        if coords == "tangent":
+            jet = coordinate_jet(model, q, psi, psidot)
+            if jet is not None:
+                chained = (gq.index_select(-1, jet.dofs).unsqueeze(-2) @ jet.J).squeeze(-2)
+                gq = gq.index_copy(-1, jet.dofs, chained)
+        out = [gq.sum_to_size(q.shape) if need[0] else None,
+               (g @ der.dqd).squeeze(-2).sum_to_size(qd.shape) if need[1] else None,
+               lam.sum_to_size(tau.shape) if need[2] else None]
+        others = [gravity, f_ext, *params]
+        wanted = [k for k in range(len(others)) if need[3 + k]]
+        rest = [None] * len(others)
+        if wanted:
+            def fn(*xs):
+                o = list(others)
+                for k, x in zip(wanted, xs):
+                    o[k] = x
+                return inverse_dynamics(_with_params(model, o[2:]), q, psi, psidot, o[0],
+                                        o[1]).tau
+
+            _, pullback = torch.func.vjp(fn, *(others[k] for k in wanted))
+            for k, gk in zip(wanted, pullback(-lam)):
+                rest[k] = gk
+        return (None, None, *out, *rest)
+
+
+def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+                        gravity=GRAVITY, f_ext: Tensor | None = None, coords: str = "tangent",
+                        analytical_grad: bool = True) -> Tensor:
+    """Forward dynamics differentiated by the analytical derivatives (or plain autograd).
+
+    Args:
+        model, q, tau, gravity, f_ext: as :func:`forward_dynamics`.
+        qd: (*B, nv): ``psi`` (coords "tangent") or ``qdot`` (coords "q"); zeros if None.
+        coords: ``"tangent"``: returns ``psidot``; ``"q"``: returns ``qddot``, the second
+            time derivative of q.
+        analytical_grad: backward by :class:`ForwardDynamicsFunction`; False: plain
+            autograd through the recursion and the Cholesky solve (and forward mode).
+
+    Returns:
+        (*B, nv), with the same gradients w.r.t. every tensor input for either backward.
+    """
+    _check_coords(coords)
+    q, qd, _, _ = as_state(model, q, qd)
+    tau = _tensor("tau", tau, model, model.nv)
+    gravity = _gravity_tensor(model, gravity)
+    if not analytical_grad:
+        return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
+    return ForwardDynamicsFunction.apply(model, coords, q, qd, tau, gravity, f_ext,
+                                         *(getattr(model, n) for n in PARAMS))
+
+
+class ForwardDynamics(nn.Module):
+    """Forward dynamics layer: ``forward(q, qd, tau, f_ext=None)`` is :func:`forward_dynamics_ad`.
+
+    Args:
+        model: a :class:`~torchcmtm.Model`, or a :class:`~torchcmtm.layers.ModelModule` to
+            share (e.g. learnable) tensors with other layers.
+        gravity: (3,) world gravity, kept as the buffer ``gravity``; None for none.
+        coords, analytical_grad: as :func:`forward_dynamics_ad`.
+
+    Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``)
+    uses the analytical derivatives; forward mode needs ``analytical_grad=False``.
+    """
+
+    def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
+                 analytical_grad: bool = True):
+        super().__init__()
+        _check_coords(coords)
+        self.robot = _robot(model)
+        self.coords, self.analytical_grad = coords, analytical_grad
+        self.register_buffer("gravity", _gravity_tensor(self.robot.model(), gravity))
+
+    def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
+                f_ext: Tensor | None = None) -> Tensor:
+        return forward_dynamics_ad(self.robot.model(), q, qd, tau, self.gravity, f_ext,
+                                   self.coords, self.analytical_grad)
+
+    def extra_repr(self) -> str:
+        return f"coords={self.coords!r}, analytical_grad={self.analytical_grad}"
+
+
+# --- integration on the joint group --------------------------------------------------------
+
+
+def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
+    """``q (+) v``: move the configuration along the tangent vector v (v layout) for unit time.
+
+    Revolute and prismatic joints add; a spherical joint composes on the right,
+    ``exp([q' x]) = exp([q x]) exp([v x])`` (so ``v`` is ``d theta`` of the library's
+    tangent coordinates); a free root follows the SE(3) exponential of the local twist
+    ``v = [v_lin; w]``: ``R' = R exp([w x])``, ``p' = p + R J_l(w) v_lin`` with the left
+    Jacobian ``J_l(w) = J_r(-w)`` (Pinocchio's ``integrate`` for its free flyer).  Rotation
+    vectors are returned with angle in ``[0, pi]`` (:func:`~torchcmtm.spatial.so3_log`).
+
+    q: (*B, nq), v: (*B, nv) -> (*B, nq).
+    """
+    q, v, _, batch = as_state(model, q, v)
+    q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
+    out = q + v
+    for t in (JointType.SPHERICAL, JointType.FREE):
+        if t not in model.type_dofs:
+            continue
+        dofs = model.type_dofs[t]                                    # (n, nv_t)
+        qt, vt = q[..., dofs], v[..., dofs]
+        R = so3_exp(qt[..., -3:])
+        rot = so3_log(R @ so3_exp(vt[..., -3:]))
+        if t == JointType.SPHERICAL:
+            new = rot
+        else:
+            Jl = so3_right_jacobian(-vt[..., 3:])
+            pos = qt[..., :3] + (R @ Jl @ vt[..., :3, None])[..., 0]
+            new = torch.cat((pos, rot), dim=-1)
+        out = out.index_copy(-1, dofs.flatten(), new.flatten(-2))
+    return out
+
+
+class Rollout(NamedTuple):
+    """A simulated trajectory: q (*B, T+1, nq), qd (*B, T+1, nv), qdd (*B, T, nv)."""
+
+    q: Tensor
+    qd: Tensor
+    qdd: Tensor
+
+
+def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: float,
+            n_steps: int | None = None, gravity=GRAVITY, f_ext: Tensor | None = None,
+            analytical_grad: bool = False) -> Rollout:
+    """Simulate with the semi-implicit (symplectic) Euler scheme on the joint group.
+
+        qdd_k     = FD(q_k, qd_k, tau_k)
+        qd_{k+1}  = qd_k + dt qdd_k
+        q_{k+1}   = q_k (+) dt qd_{k+1}                    (:func:`integrate`)
+
+    The scheme is first order and symplectic for conservative systems: the energy error
+    stays bounded (O(dt)) instead of drifting.  Everything is batched over ``*B`` and
+    differentiable (plain autograd, or the analytical forward-dynamics backward with
+    ``analytical_grad=True``).
+
+    Args:
+        q0: (*B, nq), qd0: (*B, nv) initial state (qd in v layout).
+        tau: (*B, T, nv) torques of each step (T steps), or a callable
+            ``tau(k, q_k, qd_k) -> (*B, nv)`` (a controller), which needs ``n_steps``.
+        dt: time step.  gravity, f_ext: as :func:`forward_dynamics` (f_ext constant).
+
+    Returns:
+        :class:`Rollout` with the T+1 states and the T accelerations.
+    """
+    if callable(tau):
+        if n_steps is None:
+            raise ValueError("rollout: n_steps is required when tau is a callable")
+        steps, torque = int(n_steps), tau
+    else:
+        if not isinstance(tau, Tensor) or tau.ndim < 2 or tau.shape[-1] != model.nv:
+            shape = tuple(tau.shape) if isinstance(tau, Tensor) else type(tau).__name__
+            raise ValueError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a "
+                             f"callable, got {shape}")
+        steps = tau.shape[-2]
+        if n_steps is not None and int(n_steps) != steps:
+            raise ValueError(f"n_steps = {n_steps} but tau has {steps} steps")
+
+        def torque(k, q, qd):
+            return tau[..., k, :]
+    q, qd, _, _ = as_state(model, q0, qd0)
+    qs, qds, qdds = [q], [qd], []
+    for k in range(steps):
+        qdd = forward_dynamics_ad(model, q, qd, torque(k, q, qd), gravity, f_ext,
+                                  analytical_grad=analytical_grad)
+        qd = qd + dt * qdd
+        q = integrate(model, q, dt * qd)
+        qs.append(q)
+        qds.append(qd)
+        qdds.append(qdd)
+    batch = torch.broadcast_shapes(*(x.shape[:-1] for x in qs + qds + qdds))
+
+    def stack(xs):
+        return torch.stack([x.expand(batch + x.shape[-1:]) for x in xs], dim=-2)
+
+    if not qdds:
+        empty = torch.zeros(batch + (0, model.nv), dtype=q.dtype, device=q.device)
+        return Rollout(stack(qs), stack(qds), empty)
+    return Rollout(stack(qs), stack(qds), stack(qdds))
+
+
+__all__ = [
+    "mass_matrix",
+    "forward_dynamics",
+    "ForwardDynamicsDerivatives",
+    "forward_dynamics_derivatives",
+    "ForwardDynamicsFunction",
+    "forward_dynamics_ad",
+    "ForwardDynamics",
+    "integrate",
+    "Rollout",
+    "rollout",
+    "mass_matrix_from_kinematics",
+]
