@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ._checks import as_state, as_vector
 from .model import JointType, Model
-from .spatial import A_inv_vec, A_vec, cross_motion, rot, skew, so3_exp
+from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, rot, skew, so3_exp
 
 
 class Kinematics(NamedTuple):
@@ -155,7 +155,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
             R = Rp @ Rr[d]                                           # eq. 44
             p = pp[..., 0] + rot(Rp, pr[d])
             # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
-            wl = A_inv_vec(Rr[d][..., None, :, :], pr[d][..., None, :], wp)
+            wl = A_inv_rows(Rr[d], pr[d], wp)
             v = vr[d] + wl[..., 0, :]
             vd = ar[d] + wl[..., 1, :] + cross_motion(wl[..., 0, :], vr[d])
             w = torch.stack((v, vd), dim=-2)

@@ -238,6 +238,15 @@ def A_inv_vec(R: Tensor, p: Tensor, x: Tensor) -> Tensor:
     return torch.cat((rot_T(R, x[..., :3] - cross(p, x[..., 3:])), rot_T(R, x[..., 3:])), dim=-1)
 
 
+def A_inv_rows(R: Tensor, p: Tensor, X: Tensor) -> Tensor:
+    """``A(p, R)^{-1}`` applied to the k twists of X (*, k, 6) with one R (*, 3, 3), p (*, 3).
+
+    Row-vector form ``x^T R`` of :func:`A_inv_vec`, so one matrix product serves all k rows.
+    """
+    lin = X[..., :3] - cross(p[..., None, :], X[..., 3:])
+    return torch.cat((lin @ R, X[..., 3:] @ R), dim=-1)
+
+
 def A_invT_vec(R: Tensor, p: Tensor, f: Tensor) -> Tensor:
     """``A(p, R)^{-T} @ f`` for wrenches f (*, 6): ``[R f; p x (R f) + R n]`` (eq. 38)."""
     lin = rot(R, f[..., :3])
