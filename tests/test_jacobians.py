@@ -28,6 +28,7 @@ from torchcmtm import (
     link_force_jacobian,
     link_motion_jacobian,
     torque_jacobian,
+    torque_vjp,
     velocity_from_qdot,
 )
 from torchcmtm.spatial import so3_exp, so3_log
@@ -405,3 +406,21 @@ def test_inputs_are_not_mutated():
             library_jacobian(model, family, q, qd, qdd, GRAVITY, f, coords=coords)
     for x, c in zip((q, qd, qdd, f), copies):
         assert torch.equal(x, c)
+
+
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_torque_vjp_equals_weighted_rows_of_the_jacobian(coords):
+    """torque_vjp(g) == g @ torque_jacobian, on a floating branched tree with f_ext."""
+    model = rb.build_torch(rb.random_spec(["spherical", "revolute", "prismatic", "spherical",
+                                     "revolute", "fixed", "revolute"], [-1, 0, 1, 0, 3, 4, 2],
+                                    seed=8, floating=True, n_frames=0))
+    q, qd, qdd = rb.random_state(model, 2, batch=(3,))
+    g = torch.randn(3, model.nv, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    f_ext = torch.randn(model.n_links, 6, dtype=torch.float64,
+                        generator=torch.Generator().manual_seed(2))
+    jac = torque_jacobian(model, q, qd, qdd, coords=coords, f_ext=f_ext)
+    for chunk in (None, 2):
+        vjp = torque_vjp(model, q, qd, qdd, g, coords=coords, f_ext=f_ext, chunk_size=chunk)
+        for v, J in zip(vjp, jac):
+            ref = (g[:, None, :] @ J)[:, 0]
+            assert torch.allclose(v, ref, rtol=1e-12, atol=1e-12 * ref.abs().max())

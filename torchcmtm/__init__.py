@@ -20,6 +20,7 @@ from .jacobians import (
     link_force_jacobian,
     link_motion_jacobian,
     torque_jacobian,
+    torque_vjp,
     velocity_from_qdot,
 )
 from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
@@ -67,6 +68,7 @@ __all__ = [
     "link_force_jacobian",
     "joint_wrench_jacobian",
     "torque_jacobian",
+    "torque_vjp",
     "composite_blocks",
     "coordinate_jet",
     "velocity_from_qdot",

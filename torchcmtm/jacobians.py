@@ -41,7 +41,7 @@ import torch
 from torch import Tensor
 
 from ._batching import default_chunk, in_chunks
-from ._checks import as_state
+from ._checks import as_state, as_vector
 from .cmtm import joint_variation_world, local_variation
 from .dynamics import (
     GRAVITY,
@@ -51,7 +51,14 @@ from .dynamics import (
     link_forces,
     world_inertias,
 )
-from .kinematics import Kinematics, base_acceleration, kinematics, subtree_sum, world_axes
+from .kinematics import (
+    Kinematics,
+    ancestor_sum,
+    base_acceleration,
+    kinematics,
+    subtree_sum,
+    world_axes,
+)
 from .model import JointType, Model
 from .spatial import (
     A_invT_vec,
@@ -450,6 +457,31 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
+def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_ext,
+                  rows: Tensor):
+    """Factors of the torque Jacobian: rows ``ell (*B, n_r, 12)`` and ``a (*B, n_r, 6)``,
+    columns ``C23 (*B, 12, 3nv)`` and ``Psi (*B, 6, 3nv)`` (see :func:`torque_jacobian`)."""
+    kin = kinematics(model, q, qd, qdd, base_acc)
+    f_joint = joint_forces(model, kin, link_forces(model, kin.v, kin.vd, f_ext))
+    cols = _columns(model, kin)
+    comp = _composite(model, kin, cols.nu, cols.sigma)
+    Psi = _descendant_columns(model, kin, cols, comp, f_joint)
+    a = cols.a[..., rows, :]
+    jl = model.dof_link[rows]
+    ell = torch.cat(((a[..., None, :] @ comp.G[..., jl, :, :])[..., 0, :],
+                     2 * inertia_apply(comp.m[..., jl], comp.h[..., jl, :],
+                                       comp.Ibar[..., jl, :, :], a)), dim=-1)
+    return ell, a, _column_matrix(cols.rho, slice(1, 3)), Psi
+
+
+def _state_batch(model: Model, batch, g, f_ext):
+    if g is not None:
+        batch = torch.broadcast_shapes(batch, g.shape[:-1])
+    if f_ext is not None:
+        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    return batch
+
+
 def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
                     qdd: Tensor | None = None, coords: str = "tangent",
                     rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY,
@@ -481,20 +513,9 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         joints = [rows] if isinstance(rows, (int, str)) else list(rows)
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
-    g = base_acceleration(model, gravity)
 
     def run(model, q, qd, qdd, base_acc, f_ext):
-        kin = kinematics(model, q, qd, qdd, base_acc)
-        f_joint = joint_forces(model, kin, link_forces(model, kin.v, kin.vd, f_ext))
-        cols = _columns(model, kin)
-        comp = _composite(model, kin, cols.nu, cols.sigma)
-        Psi = _descendant_columns(model, kin, cols, comp, f_joint)      # (*B, 6, 3nv)
-        a = cols.a[..., r, :]                                           # (*B, n_r, 6)
-        jl = model.dof_link[r]
-        ell = torch.cat(((a[..., None, :] @ comp.G[..., jl, :, :])[..., 0, :],
-                         2 * inertia_apply(comp.m[..., jl], comp.h[..., jl, :],
-                                           comp.Ibar[..., jl, :, :], a)), dim=-1)
-        C23 = _column_matrix(cols.rho, slice(1, 3))                     # (*B, 12, 3nv)
+        ell, a, C23, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext, r)
         out = torch.where(model.anc_dof[r].repeat(1, 3), ell @ C23, a @ Psi)
         if not model.is_chain:
             out = _masked(model.pair_dof[r].repeat(1, 3), out)
@@ -503,14 +524,76 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
 
-    f_ext = check_f_ext(model, f_ext)
-    if g is not None:
-        batch = torch.broadcast_shapes(batch, g.shape[:-1])
-    if f_ext is not None:
-        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
     chunk = default_chunk(model) if chunk_size == -1 else chunk_size
     return in_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, base_acc=g, f_ext=f_ext),
-                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2), batch, chunk)
+                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2),
+                     _state_batch(model, batch, g, f_ext), chunk)
+
+
+def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, grad: Tensor,
+               coords: str = "tangent", gravity=GRAVITY, f_ext: Tensor | None = None,
+               chunk_size: int | None = -1) -> Jacobian:
+    """``grad^T d tau / d(q, qd, qdd)`` in O(N) per sample, without forming the Jacobian.
+
+    Equals ``grad[..., None, :] @ torque_jacobian(...)`` for each block (and so the
+    ``torch.func.vjp`` of inverse dynamics w.r.t. the joint variations).  The pair factors
+    of :func:`torque_jacobian` collapse under the row weights: a column c of link k
+    receives ``Lambda_k . C_c + Gamma_k . Psi_c`` with ``Lambda_k = sum_{link(r) in C^(k)}
+    grad_r ell_r`` (a subtree sum) and ``Gamma_k = sum_{link(r) in P(k)} grad_r a_r`` (a
+    sum over the strict ancestors), both one level-by-level pass.
+
+    Args:
+        grad: (*B, nv) weights of the torque rows.  Other arguments as
+            :func:`torque_jacobian`.
+
+    Returns:
+        :class:`Jacobian` of three (*B, nv) vectors.
+    """
+    _check_coords(coords)
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    grad = as_vector("grad", grad, model, model.nv)
+    batch = torch.broadcast_shapes(batch, grad.shape[:-1])
+    dl = model.dof_link
+
+    def run(model, q, qd, qdd, base_acc, f_ext, grad):
+        ell, a, C23, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext,
+                                         torch.arange(model.nv, device=model.device))
+        shape = torch.broadcast_shapes(ell.shape[:-2], grad.shape[:-1])
+        w = grad.expand(shape + grad.shape[-1:])[..., None]
+        zeros = ell.new_zeros(shape + (model.n_links, 18))
+        per_link = zeros.index_add(-2, dl, torch.cat((w * ell, w * a), dim=-1).expand(
+            shape + (model.nv, 18)))
+        lam = subtree_sum(model, per_link[..., :12], -2)[..., dl, :]       # (*B, nv, 12)
+        gam = ancestor_sum(model, per_link[..., 12:], -2)[..., dl, :]      # (*B, nv, 6)
+        out = ((lam.repeat(*(1,) * (lam.dim() - 2), 3, 1) * C23.mT).sum(-1)
+               + (gam.repeat(*(1,) * (gam.dim() - 2), 3, 1) * Psi.mT).sum(-1))
+        vjp = _split(out)
+        if coords == "q":
+            vjp = _vjp_to_q_coords(vjp, coordinate_jet(model, q, qd, qdd))
+        return vjp
+
+    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
+    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
+    return in_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, base_acc=g, f_ext=f_ext, grad=grad),
+                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2, grad=1),
+                     _state_batch(model, batch, g, f_ext), chunk)
+
+
+def _vjp_to_q_coords(vjp: Jacobian, jet: CoordinateJet | None) -> Jacobian:
+    """Row vectors ``g^T [T_theta, T_psi, T_psidot]`` chained through the jet map."""
+    if jet is None:
+        return vjp
+    idx = jet.dofs
+    vt, vp, vpd = (x.index_select(-1, idx)[..., None, :] for x in vjp)
+    new = ((vt @ jet.J + vp @ jet.W1 + vpd @ jet.W2)[..., 0, :],
+           (vp @ jet.J + vpd @ jet.W3)[..., 0, :], (vpd @ jet.J)[..., 0, :])
+    out = []
+    for full, x in zip(vjp, new):
+        shape = torch.broadcast_shapes(full.shape[:-1], x.shape[:-1])
+        out.append(full.expand(shape + full.shape[-1:]).index_copy(
+            -1, idx, x.expand(shape + x.shape[-1:])))
+    return Jacobian(*out)
 
 
 __all__ = [
@@ -520,6 +603,7 @@ __all__ = [
     "link_force_jacobian",
     "joint_wrench_jacobian",
     "torque_jacobian",
+    "torque_vjp",
     "composite_blocks",
     "coordinate_jet",
     "velocity_from_qdot",

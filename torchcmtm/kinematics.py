@@ -114,6 +114,17 @@ def subtree_sum(model: Model, x: Tensor, dim: int, x_up: Tensor | None = None) -
     return from_levels(model, parts, dim)
 
 
+def ancestor_sum(model: Model, x: Tensor, dim: int) -> Tensor:
+    """``y_k = sum_{j in P(k)} x_j``: sums of a per-link tensor over each link's strict
+    ancestors (zero at the roots); level-by-level forward pass.  Same shape as ``x``."""
+    parts = to_levels(model, x, dim)
+    out = [torch.zeros_like(parts[0])]
+    for d in range(1, model.n_levels):
+        idx = model.level_parent[d]
+        out.append((out[d - 1] + parts[d - 1]).index_select(dim, idx))
+    return from_levels(model, out, dim)
+
+
 def world_axes(model: Model, kin: Kinematics) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
     world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block."""
@@ -225,4 +236,4 @@ def base_acceleration(model: Model, gravity) -> Tensor | None:
 
 
 __all__ = ["Kinematics", "FrameMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms", "subtree_sum", "world_axes"]
+           "joint_transforms", "subtree_sum", "ancestor_sum", "world_axes"]

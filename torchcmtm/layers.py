@@ -29,6 +29,7 @@ from .jacobians import (
     coordinate_jet,
     joint_wrench_jacobian,
     torque_jacobian,
+    torque_vjp,
     velocity_from_qdot,
 )
 from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
@@ -168,13 +169,31 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
     return jac
 
 
+def _state_vjp(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
+               gravity: Tensor | None, f_ext: Tensor | None, g: Tensor) -> list[Tensor]:
+    """``g^T d tau / d(q, qd, qdd)`` w.r.t. the input tensors, O(N) (:func:`torque_vjp`).
+
+    As :func:`_state_jacobian`, the tangent ``d theta`` part is chained to the
+    rotation-vector entries of q.
+    """
+    psi, psid = (qd, qdd) if coords == "tangent" else velocity_from_qdot(model, q, qd, qdd)
+    vjp = list(torque_vjp(model, q, psi, psid, g, coords, gravity=gravity, f_ext=f_ext))
+    jet = coordinate_jet(model, q, qd, qdd) if coords == "tangent" else None
+    if jet is not None:
+        chained = (vjp[0].index_select(-1, jet.dofs)[..., None, :] @ jet.J)[..., 0, :]
+        vjp[0] = vjp[0].index_copy(-1, jet.dofs, chained)
+    return vjp
+
+
 class InverseDynamicsFunction(torch.autograd.Function):
     """``tau`` (or ``(tau, f_joint)``) with the analytical vector-Jacobian product as backward.
 
     ``apply(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params)``: ``params`` are
     ``model``'s tensors in :data:`PARAMS` order, passed so that autograd sees them; use
     :func:`inverse_dynamics_ad`, which fills them in.  Backward: ``grad_x = g @ dy/dx`` for
-    x in (q, qd, qdd), one batched Jacobian evaluation (:func:`_state_jacobian`); the
+    x in (q, qd, qdd): for torques alone the O(N) analytical vector-Jacobian product
+    (:func:`~torchcmtm.jacobians.torque_vjp`), with joint wrenches one batched Jacobian
+    evaluation (:func:`_state_jacobian`); the
     gradients of ``gravity``, ``f_ext`` and the model parameters, when they need one, are a
     ``torch.func.vjp`` of the forward (plain autograd, one extra forward/backward pass).
     In both coords the gradient of q is w.r.t. its entries (rotation vectors), as autograd's.
@@ -202,12 +221,17 @@ class InverseDynamicsFunction(torch.autograd.Function):
         model, coords, wrenches = _with_params(ctx.model, params), ctx.coords, ctx.wrenches
         need = ctx.needs_input_grad[3:]
         out = [None] * len(need)
-        if any(need[:3]):
-            g = torch.cat((grads[0], grads[1].flatten(-2)), dim=-1) if wrenches else grads[0]
+        if any(need[:3]) and wrenches:
+            g = torch.cat((grads[0], grads[1].flatten(-2)), dim=-1)
             jac = _state_jacobian(model, coords, wrenches, q, qd, qdd, gravity, f_ext)
             for i, (x, J) in enumerate(zip((q, qd, qdd), jac)):
                 if need[i]:
                     out[i] = (g.unsqueeze(-2) @ J).squeeze(-2).sum_to_size(x.shape)
+        elif any(need[:3]):
+            vjp = _state_vjp(model, coords, q, qd, qdd, gravity, f_ext, grads[0])
+            for i, (x, v) in enumerate(zip((q, qd, qdd), vjp)):
+                if need[i]:
+                    out[i] = v.sum_to_size(x.shape)
         others = [gravity, f_ext, *params]
         wanted = [k for k in range(len(others)) if need[3 + k]]
         if wanted:
