@@ -250,15 +250,20 @@ class CoordinateJet(NamedTuple):
 
 
 def _block_diag(blocks: list[Tensor]) -> Tensor:
-    """Batched block-diagonal matrix of square blocks (*, m_i, m_i)."""
-    n = sum(b.shape[-1] for b in blocks)
-    batch = torch.broadcast_shapes(*(b.shape[:-2] for b in blocks))
-    rows, k = [], 0
+    """Batched block-diagonal matrix from groups of equal square blocks (*, n_g, k_g, k_g)."""
+    batch = torch.broadcast_shapes(*(b.shape[:-3] for b in blocks))
+    m = sum(b.shape[-3] * b.shape[-1] for b in blocks)
+    out = blocks[0].new_zeros(batch + (m * m,))
+    start = 0
     for b in blocks:
-        m = b.shape[-1]
-        rows.append(torch.nn.functional.pad(b.expand(batch + b.shape[-2:]), (k, n - k - m)))
-        k += m
-    return torch.cat(rows, dim=-2)
+        n, k = b.shape[-3], b.shape[-1]
+        idx = start + torch.arange(n, device=b.device)[:, None, None] * k + torch.arange(
+            k, device=b.device)[:, None]
+        flat = (idx * m + (idx - torch.arange(k, device=b.device)[:, None]
+                           + torch.arange(k, device=b.device))).flatten()
+        out = out.index_copy(-1, flat, b.expand(batch + b.shape[-3:]).flatten(-3))
+        start += n * k
+    return out.unflatten(-1, (m, m))
 
 
 def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> CoordinateJet | None:
@@ -273,11 +278,11 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
     q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
     dofs, J, W1, W2, W3, qdot, qddot = ([] for _ in range(7))
-    for i, t in enumerate(model.joint_types):
-        if t not in (JointType.SPHERICAL, JointType.FREE):
+    for t in (JointType.SPHERICAL, JointType.FREE):
+        if t not in model.type_dofs:
             continue
-        sl = slice(model.v_start[i], model.v_start[i] + model.link_nv[i])
-        qi, psi, psid = q[..., sl], qd[..., sl], qdd[..., sl]
+        idx = model.type_dofs[t]                                     # (n, k)
+        qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
         Jr = so3_right_jacobian_jet(r, None, None)[0]
         rd = torch.linalg.solve(Jr, w[..., None])[..., 0]
@@ -300,18 +305,17 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
             pd = (Rt.mT @ psi[..., :3, None])[..., 0]
             pdd = (Rt.mT @ ((W @ psi[..., :3, None])[..., 0] + psid[..., :3])[..., None])[..., 0]
             qdi, qddi = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
-        dofs += list(range(sl.start, sl.stop))
+        dofs.append(idx.flatten())
         J.append(Jq)
         W1.append(Jqd + Vs @ Jq)
         W2.append(Jqdd + Vsd @ Jq + Vs @ Jqd)
         W3.append(2 * Jqd + Vs @ Jq)
-        qdot.append(qdi)
-        qddot.append(qddi)
+        qdot.append(qdi.flatten(-2))
+        qddot.append(qddi.flatten(-2))
     if not dofs:
         return None
-    return CoordinateJet(torch.tensor(dofs, dtype=torch.long, device=q.device),
-                         _block_diag(J), _block_diag(W1), _block_diag(W2), _block_diag(W3),
-                         torch.cat(qdot, -1), torch.cat(qddot, -1))
+    return CoordinateJet(torch.cat(dofs), _block_diag(J), _block_diag(W1), _block_diag(W2),
+                         _block_diag(W3), torch.cat(qdot, -1), torch.cat(qddot, -1))
 
 
 def _to_q_coords(jac: Jacobian, jet: CoordinateJet | None) -> Jacobian:
