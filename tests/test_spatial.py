@@ -452,3 +452,15 @@ def test_batch_shapes_match_looping(batch):
             close(got, ref[k], 1e-15)
         close(so3_log(flat[3][k]), flat[7][k], 1e-15)
         close(rotvec_to_quat(qk), flat[8][k], 1e-15)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-4, 0.3, 0.5 - 1e-6, 0.5 + 1e-6, 1.0, 2.0,
+                                   math.pi - 1e-6, math.pi, 4.0, 6.0])
+def test_so3_right_jacobian_inverse_closed_form(angle):
+    from torchcmtm.spatial import so3_right_jacobian_inv
+
+    axis = torch.tensor([0.3, -0.5, 0.81], dtype=torch.float64)
+    q = axis / axis.norm() * angle
+    Jr = so3_right_jacobian(q)
+    assert torch.allclose(so3_right_jacobian_inv(q), torch.linalg.inv(Jr), atol=1e-13,
+                          rtol=1e-13)

@@ -73,6 +73,7 @@ from .spatial import (
     rot,
     skew,
     so3_exp,
+    so3_right_jacobian_inv,
     so3_right_jacobian_jet,
 )
 
@@ -284,10 +285,10 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
         idx = model.type_dofs[t]                                     # (n, k)
         qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
-        Jr = so3_right_jacobian_jet(r, None, None)[0]
-        rd = torch.linalg.solve(Jr, w[..., None])[..., 0]
-        _, Jrd, _ = so3_right_jacobian_jet(r, rd, torch.zeros_like(rd))
-        rdd = torch.linalg.solve(Jr, (wd - (Jrd @ rd[..., None])[..., 0])[..., None])[..., 0]
+        Jinv = so3_right_jacobian_inv(r)
+        rd = rot(Jinv, w)
+        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, torch.zeros_like(rd))
+        rdd = rot(Jinv, wd - rot(Jrd, rd))
         _, _, Jrdd = so3_right_jacobian_jet(r, rd, rdd)
         if t == JointType.SPHERICAL:
             Jq, Jqd, Jqdd = Jr, Jrd, Jrdd

@@ -335,6 +335,31 @@ def so3_right_jacobian(q: Tensor) -> Tensor:
     return so3_right_jacobian_jet(q, None, None)[0]
 
 
+# Series of c(s) = 1/t^2 - cot(t/2)/(2t) = -sum_{n>=1} (-1)^n B_2n t^(2n-2) / (2n)!, t^2 = s
+_JINV_SERIES_THRESHOLD = 0.25
+_BERNOULLI = (1 / 6, -1 / 30, 1 / 42, -1 / 30, 5 / 66, -691 / 2730, 7 / 6)
+
+
+def so3_right_jacobian_inv(q: Tensor) -> Tensor:
+    """``J_r(q)^{-1} = E + [q x]/2 + (1/t^2 - cot(t/2)/(2t)) [q x]^2``, t = |q| < 2 pi.
+
+    Closed form (no linear solve); Taylor series in ``t^2`` for small angles.  (*, 3) ->
+    (*, 3, 3).
+    """
+    s = (q * q).sum(-1)
+    small = s < _JINV_SERIES_THRESHOLD
+    s_small = torch.where(small, s, torch.zeros_like(s))
+    t = torch.sqrt(torch.where(small, torch.ones_like(s), s))
+    big = 1 / t**2 - torch.cos(t / 2) / (2 * t * torch.sin(t / 2))
+    series = torch.zeros_like(s)
+    for n in range(len(_BERNOULLI), 0, -1):
+        series = series * s_small - (-1) ** n * _BERNOULLI[n - 1] / math.factorial(2 * n)
+    c = torch.where(small, series, big)[..., None, None]
+    Q = skew(q)
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    return eye + 0.5 * Q + c * (Q @ Q)
+
+
 def so3_right_jacobian_jet(
     q: Tensor, qd: Tensor | None, qdd: Tensor | None
 ) -> tuple[Tensor, Tensor | None, Tensor | None]:
