@@ -15,8 +15,10 @@ from torch import Tensor
 
 from .model import _PARAM_DIMS
 
-# per-chunk budget of elements in one (chunk, L, 6, 6) intermediate tensor
+# per-chunk budget of elements in one (chunk, L, 6, 6) intermediate tensor, and a floor on the
+# chunk so that the Python work per tree level stays amortised for deep trees
 _CHUNK_ELEMENTS = 2**16
+_MIN_CHUNK = 128
 
 
 
@@ -24,7 +26,7 @@ def default_chunk(model) -> int | None:
     """Samples per chunk: None (no chunking) off the CPU."""
     if model.device.type != "cpu":
         return None
-    return max(8, _CHUNK_ELEMENTS // (36 * model.n_links))
+    return max(_MIN_CHUNK, _CHUNK_ELEMENTS // (36 * model.n_links))
 
 
 def in_chunks(fn: Callable, model, inputs: dict[str, Tensor | None], dims: dict[str, int],
