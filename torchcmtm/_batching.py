@@ -23,8 +23,8 @@ _MIN_CHUNK = 128
 
 
 def default_chunk(model) -> int | None:
-    """Samples per chunk: None (no chunking) off the CPU."""
-    if model.device.type != "cpu":
+    """Samples per chunk: None (no chunking) off the CPU and under ``torch.compile``."""
+    if model.device.type != "cpu" or torch.compiler.is_compiling():
         return None
     return max(_MIN_CHUNK, _CHUNK_ELEMENTS // (36 * model.n_links))
 

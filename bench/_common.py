@@ -1,0 +1,216 @@
+"""Shared helpers of the benchmark scripts: timing, machine info, robots, result files."""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+
+import torchcmtm
+
+RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parent.parent
+
+ROBOT_FILES = {
+    "panda": ("panda_description/urdf/panda.urdf", False),
+    "ur5": ("ur_description/urdf/ur5_robot.urdf", False),
+    "solo12": ("solo_description/robots/solo12.urdf", True),
+    "talos_reduced": ("talos_data/robots/talos_reduced.urdf", True),
+}
+
+
+# --- timing ------------------------------------------------------------------------------
+
+
+def synchronizer(device: torch.device | str) -> Callable[[], None]:
+    """``torch.cuda.synchronize`` on CUDA, a no-op elsewhere."""
+    if torch.device(device).type == "cuda":
+        return torch.cuda.synchronize
+    return lambda: None
+
+
+def measure(fn: Callable[[], object], repeats: int = 7, min_time: float = 0.05,
+            device: torch.device | str = "cpu", warmup: int = 1,
+            max_number: int = 10_000) -> dict:
+    """Seconds per call of ``fn``: median (and min) over ``repeats`` timed repeats.
+
+    After ``warmup`` untimed calls, each repeat runs ``fn`` ``number`` times in a row, with
+    ``number`` chosen from the warm-up so that one repeat lasts about ``min_time`` seconds
+    (like :mod:`timeit`'s autorange).  ``time.perf_counter`` brackets each repeat, with
+    ``torch.cuda.synchronize()`` before and after on CUDA.
+    """
+    sync = synchronizer(device)
+    t_first = math.inf
+    for _ in range(max(warmup, 1)):
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        t_first = min(t_first, time.perf_counter() - t0)
+    number = max(1, min(max_number, math.ceil(min_time / max(t_first, 1e-9))))
+    times = []
+    for _ in range(repeats):
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        sync()
+        times.append((time.perf_counter() - t0) / number)
+    times.sort()
+    return {"median_s": times[len(times) // 2] if len(times) % 2 else
+            0.5 * (times[len(times) // 2 - 1] + times[len(times) // 2]),
+            "min_s": times[0], "repeats": repeats, "number": number}
+
+
+# --- environment -------------------------------------------------------------------------
+
+
+def set_threads(n: int) -> int:
+    """``torch.set_num_threads(n)``; returns what torch reports afterwards."""
+    torch.set_num_threads(n)
+    return torch.get_num_threads()
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _git(*args: str) -> str:
+    try:
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def library_fingerprint() -> dict:
+    """Where torchcmtm was imported from, git HEAD, whether its sources differ, a hash."""
+    pkg = Path(torchcmtm.__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(pkg.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return {"path": str(pkg), "git_head": _git("rev-parse", "--short", "HEAD"),
+            "git_dirty_files": _git("status", "--porcelain", "--", "torchcmtm").splitlines(),
+            "sources_sha256": h.hexdigest()[:16]}
+
+
+def machine_info(device: torch.device | str = "cpu") -> dict:
+    """CPU model, cores, threads, versions, date, load average, library fingerprint."""
+    info = {
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch_interop_threads": torch.get_num_interop_threads(),
+        "torch_version": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "loadavg_at_start": os.getloadavg(),
+        "torchcmtm": library_fingerprint(),
+        "argv": sys.argv,
+        "device": str(device),
+    }
+    try:
+        import pinocchio
+
+        info["pinocchio_version"] = pinocchio.__version__
+    except ImportError:
+        info["pinocchio_version"] = None
+    if torch.device(device).type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return info
+
+
+# --- robots ------------------------------------------------------------------------------
+
+
+def robots_dir() -> Path:
+    """``cmeel.prefix/share/example-robot-data/robots`` of the installed package."""
+    for entry in sys.path:
+        d = Path(entry) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+        if d.is_dir():
+            return d
+    raise RuntimeError("example-robot-data is not installed (pip install example-robot-data)")
+
+
+def load_robot(name: str):
+    """``(torchcmtm.Model, pinocchio.Model)`` of an example-robot-data robot (float64);
+    the legged robots get a free-flyer root."""
+    import pinocchio as pin
+
+    if name not in ROBOT_FILES:
+        raise KeyError(f"unknown robot {name!r}; known: {sorted(ROBOT_FILES)}")
+    rel, floating = ROBOT_FILES[name]
+    path = str(robots_dir() / rel)
+    pm = pin.buildModelFromUrdf(path, pin.JointModelFreeFlyer()) if floating else \
+        pin.buildModelFromUrdf(path)
+    return torchcmtm.Model.from_pinocchio(pm), pm
+
+
+def random_state(model: torchcmtm.Model, batch: Sequence[int], seed: int = 0):
+    """Seeded random ``(q, qd, qdd)`` (*batch, nv) in the model's dtype and device, with q
+    inside finite joint limits."""
+    g = torch.Generator().manual_seed(seed)
+    shape = tuple(batch) + (model.nv,)
+    lo = model.q_lower.cpu().clamp(min=-math.pi)
+    hi = model.q_upper.cpu().clamp(max=math.pi)
+    q = lo + (hi - lo) * torch.rand(shape, generator=g, dtype=torch.float64)
+    qd = torch.randn(shape, generator=g, dtype=torch.float64)
+    qdd = torch.randn(shape, generator=g, dtype=torch.float64)
+    return tuple(x.to(dtype=model.dtype, device=model.device) for x in (q, qd, qdd))
+
+
+# --- results -----------------------------------------------------------------------------
+
+
+def write_results(stem: str, rows: list[dict], meta: dict) -> tuple[Path, Path]:
+    """``results/<stem>.csv`` (one row per measurement) and ``results/<stem>.json``."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    meta = dict(meta, loadavg_at_end=os.getloadavg())
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    csv_path = RESULTS / f"{stem}.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    json_path = RESULTS / f"{stem}.json"
+    json_path.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1, default=str) + "\n")
+    return csv_path, json_path
+
+
+def print_table(rows: list[dict], columns: Sequence[str], title: str = "") -> str:
+    """Print (and return) a fixed-width text table of some columns of ``rows``."""
+
+    def fmt(x) -> str:
+        if isinstance(x, float):
+            return f"{x:.4g}"
+        return "" if x is None else str(x)
+
+    cells = [[fmt(r.get(c)) for c in columns] for r in rows]
+    widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
+    lines = [title] if title else []
+    lines.append("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
+    lines += ["  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in cells]
+    text = "\n".join(lines)
+    print(text, flush=True)
+    return text
