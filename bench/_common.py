@@ -107,7 +107,8 @@ def library_fingerprint() -> dict:
     for f in sorted(pkg.glob("*.py")):
         h.update(f.name.encode())
         h.update(f.read_bytes())
-    return {"path": str(pkg), "git_head": _git("rev-parse", "--short", "HEAD"),
+    path = str(pkg.relative_to(REPO)) if pkg.is_relative_to(REPO) else "site-packages"
+    return {"path": path, "git_head": _git("rev-parse", "--short", "HEAD"),
             "git_dirty_files": _git("status", "--porcelain", "--", "torchcmtm").splitlines(),
             "sources_sha256": h.hexdigest()[:16]}
 
