@@ -5,9 +5,12 @@ ones) this times, per sample, at several batch sizes and dtypes:
 
 * ``analytical``: ``torchcmtm.torque_jacobian(model, q, qd, qdd)`` (tangent coordinates, all
   three blocks ``dtau/dq``, ``dtau/dqd``, ``dtau/dqdd``), eager;
-* ``compiled``: the same with ``chunk_size=None`` under ``torch.compile`` (the library's
-  CPU batch chunking is a Python loop that dynamo would unroll); only with ``--compile``:
-  compiling takes minutes per shape on a 2-core CPU, and the compile time is recorded;
+* ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
+  chunks of ``--compile-chunk`` samples (default 256) in a Python loop on CPUs (whole batch
+  on GPUs): the library's own CPU chunking is a Python loop that dynamo would unroll, and
+  one compiled call over 4096 samples runs out of cache (panda: 33 vs 14 us per sample);
+  only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
+  the compile time is recorded;
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
   ``inverse_dynamics``, differentiated w.r.t. a tangent perturbation ``q + T(q) dtheta``
   (``T = I`` for 1-DoF joints, ``blkdiag(R, J_r(r)^-1)`` for a free root: Pinocchio's and
@@ -153,12 +156,17 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict):
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
         return functools.partial(torchcmtm.inverse_dynamics, model, q, qd, qdd)
-    if method == "compiled":      # unchunked: dynamo would unroll the chunk loop
+    if method == "compiled":      # compiled per chunk: dynamo would unroll the chunk loop
         fn = compiled_cache.setdefault(id(model), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),
             dynamic=False))
-        return functools.partial(fn, q, qd, qdd)
+        n = q.shape[0]
+        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 256))
+        if n % chunk:
+            raise ValueError(f"--compile-chunk {chunk} must divide the batch {n}")
+        return lambda: [fn(q[i:i + chunk], qd[i:i + chunk], qdd[i:i + chunk])
+                        for i in range(0, n, chunk)]
     if method in ("jacfwd", "jacrev"):
         return functools.partial(func_jacobian(model, method), q, qd, qdd, tangent_map(model, q))
     if method == "pinocchio":
@@ -221,7 +229,7 @@ def time_point(fn, batch: int, budget_s: float, device) -> dict:
 def run_timings(args, device) -> list[dict]:
     rows = []
     adam = adam_status()
-    compiled_cache: dict = {}
+    compiled_cache: dict = {"chunk": args.compile_chunk}
     for robot in args.robots:
         base, pm = load_robot(robot)
         for dname in args.dtypes:
@@ -462,6 +470,8 @@ def main() -> None:
                     "memory probe (< 2 min)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--compile-batches", type=int, nargs="+", default=[4096])
+    ap.add_argument("--compile-chunk", type=int, default=256,
+                    help="samples per compiled call on CPUs (a divisor of the batches)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
                          f"{FUNC_FULL_MAX}")

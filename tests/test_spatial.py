@@ -244,6 +244,10 @@ def test_so3_right_jacobian_jet_vs_jacfwd_in_time():
     J1, none1, none2 = so3_right_jacobian_jet(q, None, None)
     assert none1 is None and none2 is None
     close(J1, J, 0)
+    J2, Jd2, none3 = so3_right_jacobian_jet(q, qd, None)
+    assert none3 is None
+    close(J2, J, 0)
+    close(Jd2, Jd, 0)
 
 
 # --- 100-digit reference at special angles --------------------------------------------------

@@ -23,10 +23,15 @@ _MIN_CHUNK = 128
 
 
 def default_chunk(model) -> int | None:
-    """Samples per chunk: None (no chunking) off the CPU and under ``torch.compile``."""
+    """Samples per chunk: None (no chunking) off the CPU and under ``torch.compile``.
+
+    The per-thread budget is multiplied by ``torch.get_num_threads()``: intra-op threads
+    split each op, so every thread keeps a share of the size that suits one core.
+    """
     if model.device.type != "cpu" or torch.compiler.is_compiling():
         return None
-    return max(_MIN_CHUNK, _CHUNK_ELEMENTS // (36 * model.n_links))
+    per_thread = max(_MIN_CHUNK, _CHUNK_ELEMENTS // (36 * model.n_links))
+    return per_thread * max(1, torch.get_num_threads())
 
 
 def in_chunks(fn: Callable, model, inputs: dict[str, Tensor | None], dims: dict[str, int],

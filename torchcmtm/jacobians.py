@@ -69,6 +69,7 @@ from .spatial import (
     force_cross_vec,
     inertia_apply,
     inertia_matrix_from_params,
+    matmul_motion_cross,
     motion_cross,
     rot,
     skew,
@@ -136,18 +137,21 @@ class _Composite(NamedTuple):
 
 
 def _world_links(model: Model, kin: Kinematics, nu: Tensor):
-    """World-frame inertia (origin form), its 6x6 matrix, momentum and ``[nu .]^T M``."""
+    """World-frame inertia (origin form), its 6x6 matrix, momentum and ``[nu .]^T M``.
+
+    ``M`` is symmetric, so ``[nu .]^T M = (M [nu .])^T``.
+    """
     m, h, Ibar = world_inertias(model, kin)
     M = inertia_matrix_from_params(m, h, Ibar)
     mu = inertia_apply(m, h, Ibar, nu)
-    Q = motion_cross(nu).mT @ M
+    Q = matmul_motion_cross(M, nu).mT
     return m, h, Ibar, M, mu, Q
 
 
 def _link_blocks(model: Model, kin: Kinematics, nu: Tensor) -> _Composite:
     """``M^w_j`` and ``G^w_j = D^w_j - M^w_j [nu_j .]`` of each single link (eqs. 15, 62)."""
     m, h, Ibar, M, mu, Q = _world_links(model, kin, nu)
-    return _Composite(m, h, Ibar, M, -force_cross(mu) - Q - M @ motion_cross(nu))
+    return _Composite(m, h, Ibar, M, -force_cross(mu) - Q - Q.mT)
 
 
 def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Composite:
@@ -164,9 +168,9 @@ def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Com
     m, h, Ibar, mu = subtree_sum(model, packed, -2).split((1, 3, 9, 6), dim=-1)
     m, Ibar = m[..., 0], Ibar.unflatten(-1, (3, 3))
     M = inertia_matrix_from_params(m, h, Ibar)
-    P = (M @ motion_cross(sigma)).flatten(-2)                               # M^_k [sigma_k .]
+    P = matmul_motion_cross(M, sigma).flatten(-2)                          # M^_k [sigma_k .]
     Qh = subtree_sum(model, Q.flatten(-2), -2, P).unflatten(-1, (6, 6))
-    return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - M @ motion_cross(nu))
+    return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - matmul_motion_cross(M, nu))
 
 
 def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
@@ -176,7 +180,7 @@ def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Ten
     """
     cols = _columns(model, kin)
     c = _composite(model, kin, cols.nu, cols.sigma)
-    return c.M, c.G + c.M @ motion_cross(cols.nu), c.G
+    return c.M, c.G + matmul_motion_cross(c.M, cols.nu), c.G
 
 
 def _descendant_columns(model: Model, kin: Kinematics, cols: _Columns, comp: _Composite,
@@ -267,6 +271,19 @@ def _block_diag(blocks: list[Tensor]) -> Tensor:
     return out.unflatten(-1, (m, m))
 
 
+class _JetGroup(NamedTuple):
+    """The jet map of the joints of one type, blockwise: ``idx (n, k)`` their DoF indices,
+    ``J, W1, W2, W3 (*B, n, k, k)`` the blocks and ``qdot, qddot (*B, n, k)``."""
+
+    idx: Tensor
+    J: Tensor
+    W1: Tensor
+    W2: Tensor
+    W3: Tensor
+    qdot: Tensor
+    qddot: Tensor
+
+
 def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> CoordinateJet | None:
     """Jet map of ERRATA sec. 6 for every spherical and free joint (None if there are none).
 
@@ -276,9 +293,20 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     factor uses the 6D motion cross ``[psi .]``.  q (*B, nq), qd, qdd (*B, nv) are the
     library's state (qd = psi, qdd = psidot); qdot, qddot are recovered from them.
     """
+    groups = _jet_groups(model, q, qd, qdd)
+    if not groups:
+        return None
+    dense = (_block_diag([getattr(g, f) for g in groups]) for f in ("J", "W1", "W2", "W3"))
+    return CoordinateJet(torch.cat([g.idx.flatten() for g in groups]), *dense,
+                         torch.cat([g.qdot.flatten(-2) for g in groups], -1),
+                         torch.cat([g.qddot.flatten(-2) for g in groups], -1))
+
+
+def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGroup]:
+    """:func:`coordinate_jet` as one :class:`_JetGroup` per multi-DoF joint type."""
     batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
     q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
-    dofs, J, W1, W2, W3, qdot, qddot = ([] for _ in range(7))
+    groups = []
     for t in (JointType.SPHERICAL, JointType.FREE):
         if t not in model.type_dofs:
             continue
@@ -287,7 +315,7 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
         Jinv = so3_right_jacobian_inv(r)
         rd = rot(Jinv, w)
-        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, torch.zeros_like(rd))
+        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
         rdd = rot(Jinv, wd - rot(Jrd, rd))
         _, _, Jrdd = so3_right_jacobian_jet(r, rd, rdd)
         if t == JointType.SPHERICAL:
@@ -306,17 +334,9 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
             pd = (Rt.mT @ psi[..., :3, None])[..., 0]
             pdd = (Rt.mT @ ((W @ psi[..., :3, None])[..., 0] + psid[..., :3])[..., None])[..., 0]
             qdi, qddi = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
-        dofs.append(idx.flatten())
-        J.append(Jq)
-        W1.append(Jqd + Vs @ Jq)
-        W2.append(Jqdd + Vsd @ Jq + Vs @ Jqd)
-        W3.append(2 * Jqd + Vs @ Jq)
-        qdot.append(qdi.flatten(-2))
-        qddot.append(qddi.flatten(-2))
-    if not dofs:
-        return None
-    return CoordinateJet(torch.cat(dofs), _block_diag(J), _block_diag(W1), _block_diag(W2),
-                         _block_diag(W3), torch.cat(qdot, -1), torch.cat(qddot, -1))
+        groups.append(_JetGroup(idx, Jq, Jqd + Vs @ Jq, Jqdd + Vsd @ Jq + Vs @ Jqd,
+                                2 * Jqd + Vs @ Jq, qdi, qddi))
+    return groups
 
 
 def _to_q_coords(jac: Jacobian, jet: CoordinateJet | None) -> Jacobian:
@@ -357,7 +377,7 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
             continue
         sl = slice(model.v_start[i], model.v_start[i] + model.link_nv[i])
         r, rd, rdd = q[..., sl][..., -3:], qdot[..., sl][..., -3:], qddot[..., sl][..., -3:]
-        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, rdd)
+        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
         w = (Jr @ rd[..., None])[..., 0]
         wd = (Jr @ rdd[..., None] + Jrd @ rd[..., None])[..., 0]
         if t == JointType.FREE:
@@ -575,7 +595,7 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
                + (gam.repeat(*(1,) * (gam.dim() - 2), 3, 1) * Psi.mT).sum(-1))
         vjp = _split(out)
         if coords == "q":
-            vjp = _vjp_to_q_coords(vjp, coordinate_jet(model, q, qd, qdd))
+            vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))
         return vjp
 
     g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
@@ -585,19 +605,21 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
                      _state_batch(model, batch, g, f_ext), chunk)
 
 
-def _vjp_to_q_coords(vjp: Jacobian, jet: CoordinateJet | None) -> Jacobian:
-    """Row vectors ``g^T [T_theta, T_psi, T_psidot]`` chained through the jet map."""
-    if jet is None:
-        return vjp
-    idx = jet.dofs
-    vt, vp, vpd = (x.index_select(-1, idx)[..., None, :] for x in vjp)
-    new = ((vt @ jet.J + vp @ jet.W1 + vpd @ jet.W2)[..., 0, :],
-           (vp @ jet.J + vpd @ jet.W3)[..., 0, :], (vpd @ jet.J)[..., 0, :])
-    out = []
-    for full, x in zip(vjp, new):
-        shape = torch.broadcast_shapes(full.shape[:-1], x.shape[:-1])
-        out.append(full.expand(shape + full.shape[-1:]).index_copy(
-            -1, idx, x.expand(shape + x.shape[-1:])))
+def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
+    """Row vectors ``g^T [T_theta, T_psi, T_psidot]`` chained through the jet map, joint by
+    joint (its blocks; the dense block-diagonal form is never built)."""
+    out = list(vjp)
+    for grp in groups:
+        idx = grp.idx.flatten()
+        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.idx.shape)[..., None, :]
+                       for x in vjp)                                    # (*B, n, 1, k)
+        new = ((vt @ grp.J + vp @ grp.W1 + vpd @ grp.W2),
+               (vp @ grp.J + vpd @ grp.W3), vpd @ grp.J)
+        for i, x in enumerate(new):
+            x = x[..., 0, :].flatten(-2)
+            shape = torch.broadcast_shapes(out[i].shape[:-1], x.shape[:-1])
+            out[i] = out[i].expand(shape + out[i].shape[-1:]).index_copy(
+                -1, idx, x.expand(shape + x.shape[-1:]))
     return Jacobian(*out)
 
 

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ._checks import as_state, as_vector
 from .model import JointType, Model
-from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, rot, skew, so3_exp
+from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
 
 
 class Kinematics(NamedTuple):
@@ -65,7 +65,7 @@ def joint_transforms(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
             Ka = skew(axis)
             s, c = torch.sin(qt)[..., None], torch.cos(qt)[..., None]
             eye = torch.eye(3, dtype=q.dtype, device=q.device)
-            Rs.append(eye + s * Ka + (1 - c) * (Ka @ Ka))
+            Rs.append(eye + s * Ka + (1 - c) * mm(Ka, Ka))
             ps.append(torch.zeros(batch + (n, 3), dtype=q.dtype, device=q.device))
         elif t == JointType.PRISMATIC:
             axis = model.axis[model.type_links[t]]
@@ -144,7 +144,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
         batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
     L = model.n_links
     R_J, p_J = joint_transforms(model, q)
-    R_rel = model.R_off @ R_J
+    R_rel = mm(model.R_off, R_J)
     p_rel = model.p_off + rot(model.R_off, p_J)
     v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
     a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
@@ -163,7 +163,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
         else:
             idx = model.level_parent[d]
             Rp, pp, wp = (x.index_select(-3, idx) for x in (Rs[-1], ps[-1][..., None], ws[-1]))
-            R = Rp @ Rr[d]                                           # eq. 44
+            R = mm(Rp, Rr[d])                                           # eq. 44
             p = pp[..., 0] + rot(Rp, pr[d])
             # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
             wl = A_inv_rows(Rr[d], pr[d], wp)
@@ -219,7 +219,7 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameM
     pl = torch.where(on_world[:, None], 0.0, kin.p.index_select(-2, links))
     vl = torch.where(on_world[:, None], 0.0, kin.v.index_select(-2, links))
     vdl = torch.where(on_world[:, None], 0.0, kin.vd.index_select(-2, links))
-    R = Rl @ Rf
+    R = mm(Rl, Rf)
     p = pl + rot(Rl, pf)
     v = A_inv_vec(Rf, pf, vl)
     vd = A_inv_vec(Rf, pf, vdl)

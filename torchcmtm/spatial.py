@@ -65,15 +65,31 @@ for _k in range(9):
     _INERTIA[4 + _k, 3 + _k // 3, 3 + _k % 3] = 1.0
 _MOTION, _FORCE = _MOTION.reshape(6, 36), _FORCE.reshape(6, 36)
 _INERTIA = _INERTIA.reshape(13, 36)
+_STRUCTURE = {"_SKEW": _SKEW, "_MOTION": _MOTION, "_FORCE": _FORCE, "_INERTIA": _INERTIA}
 _CONSTANTS: dict = {}
 
 
 def _constant(name: str, like: Tensor) -> Tensor:
-    """A structure tensor of this module in the dtype and device of ``like`` (cached)."""
+    """A structure tensor of this module in the dtype and device of ``like`` (cached; under
+    ``torch.compile`` a constant of the graph, so that tracing does not break here)."""
+    if torch.compiler.is_compiling():
+        return _STRUCTURE[name].to(dtype=like.dtype, device=like.device)
     key = (name, like.dtype, like.device)
     if key not in _CONSTANTS:
-        _CONSTANTS[key] = globals()[name].to(dtype=like.dtype, device=like.device)
+        _CONSTANTS[key] = _STRUCTURE[name].to(dtype=like.dtype, device=like.device)
     return _CONSTANTS[key]
+
+
+def mm(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` for batches of 3x3 (or smaller) factors a (*, n, k), b (*, k, m), k <= 3.
+
+    Eager: ``torch.matmul``.  Under ``torch.compile``: the k products broadcast and summed,
+    which inductor fuses with the surrounding elementwise work (a batched matmul is an
+    external kernel that does not fuse and is slow for 3x3 factors).
+    """
+    if torch.compiler.is_compiling() and a.shape[-1] <= 3:
+        return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+    return a @ b
 
 
 def skew(x: Tensor) -> Tensor:
@@ -92,7 +108,7 @@ def A_matrix(R: Tensor, p: Tensor) -> Tensor:
     """
     R, p = torch.broadcast_tensors(R, p[..., None].expand(p.shape + (3,)))
     p = p[..., 0]
-    top = torch.cat((R, skew(p) @ R), dim=-1)
+    top = torch.cat((R, mm(skew(p), R)), dim=-1)
     bottom = torch.cat((torch.zeros_like(R), R), dim=-1)
     return torch.cat((top, bottom), dim=-2)
 
@@ -103,6 +119,18 @@ def motion_cross(v: Tensor) -> Tensor:
     v: (*, 6) -> (*, 6, 6); ``motion_cross(v1) @ v2`` is the product v1 . v2 (Lie bracket).
     """
     return (v @ _constant("_MOTION", v)).unflatten(-1, (6, 6))
+
+
+def matmul_motion_cross(X: Tensor, v: Tensor) -> Tensor:
+    """``X @ [v .]`` (eq. 8) for rows X (*, n, 6) and a twist v (*, 6), without the operator.
+
+    With ``[v .] = [[W, V], [O, W]]`` and ``x^T [w x] = (x x w)^T`` for each row x, the
+    product is ``[X_a x w, X_a x v_lin + X_b x w]`` (row-wise cross products of the linear
+    and angular halves ``X_a``, ``X_b``): three cross products instead of a 6x6 matmul.
+    """
+    w, lin = v[..., None, 3:], v[..., None, :3]
+    Xa, Xb = X[..., :3], X[..., 3:]
+    return torch.cat((cross(Xa, w), cross(Xa, lin) + cross(Xb, w)), dim=-1)
 
 
 def force_cross(f: Tensor) -> Tensor:
@@ -125,7 +153,7 @@ def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
     C = skew(com)
     eye = torch.eye(3, dtype=C.dtype, device=C.device)
     top = torch.cat((m * eye.expand_as(C), m * C.transpose(-1, -2)), dim=-1)
-    bottom = torch.cat((m * C, inertia_com + m * (C @ C.transpose(-1, -2))), dim=-1)
+    bottom = torch.cat((m * C, inertia_com + m * mm(C, C.transpose(-1, -2))), dim=-1)
     return torch.cat((top, bottom), dim=-2)
 
 
@@ -137,7 +165,7 @@ def inertia_params(mass: Tensor, com: Tensor, inertia_com: Tensor
     of bodies expressed in one frame add.  mass (*,), com (*, 3), inertia_com (*, 3, 3).
     """
     C = skew(com)
-    return mass, mass[..., None] * com, inertia_com - mass[..., None, None] * (C @ C)
+    return mass, mass[..., None] * com, inertia_com - mass[..., None, None] * mm(C, C)
 
 
 def inertia_apply(m: Tensor, h: Tensor, Ibar: Tensor, x: Tensor) -> Tensor:
@@ -155,7 +183,7 @@ def inertia_transform(R: Tensor, p: Tensor, m: Tensor, h: Tensor, Ibar: Tensor
     """
     hr = rot(R, h)
     P, H = skew(p), skew(hr)
-    I = R @ Ibar @ R.mT - m[..., None, None] * (P @ P) - P @ H - H @ P
+    I = mm(mm(R, Ibar), R.mT) - m[..., None, None] * mm(P, P) - mm(P, H) - mm(H, P)
     return m, m[..., None] * p + hr, I
 
 
@@ -183,16 +211,16 @@ def D_matrix(M: Tensor, v: Tensor) -> Tensor:
 
 def apply_A(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
     """``A(p, R) @ Y`` for Y (*, 6, n): ``[R y + p x (R w); R w]``."""
-    lin = R @ Y[..., :3, :]
-    ang = R @ Y[..., 3:, :]
-    return torch.cat((lin + skew(p) @ ang, ang), dim=-2)
+    lin = mm(R, Y[..., :3, :])
+    ang = mm(R, Y[..., 3:, :])
+    return torch.cat((lin + mm(skew(p), ang), ang), dim=-2)
 
 
 def apply_A_inv(R: Tensor, p: Tensor, Y: Tensor) -> Tensor:
     """``A(p, R)^{-1} @ Y`` for Y (*, 6, n): ``[R^T (y - p x w); R^T w]``."""
     Rt = R.mT
-    lin = Y[..., :3, :] - skew(p) @ Y[..., 3:, :]
-    return torch.cat((Rt @ lin, Rt @ Y[..., 3:, :]), dim=-2)
+    lin = Y[..., :3, :] - mm(skew(p), Y[..., 3:, :])
+    return torch.cat((mm(Rt, lin), mm(Rt, Y[..., 3:, :])), dim=-2)
 
 
 def apply_A_invT(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
@@ -200,16 +228,16 @@ def apply_A_invT(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
 
     Maps a wrench from the child frame to the parent frame (eq. 38).
     """
-    lin = R @ F[..., :3, :]
-    ang = R @ F[..., 3:, :]
-    return torch.cat((lin, ang + skew(p) @ lin), dim=-2)
+    lin = mm(R, F[..., :3, :])
+    ang = mm(R, F[..., 3:, :])
+    return torch.cat((lin, ang + mm(skew(p), lin)), dim=-2)
 
 
 def apply_A_T(R: Tensor, p: Tensor, F: Tensor) -> Tensor:
     """``A(p, R)^T @ F`` for wrenches F (*, 6, n): ``[R^T f; R^T (n - p x f)]``."""
     Rt = R.mT
-    ang = F[..., 3:, :] - skew(p) @ F[..., :3, :]
-    return torch.cat((Rt @ F[..., :3, :], Rt @ ang), dim=-2)
+    ang = F[..., 3:, :] - mm(skew(p), F[..., :3, :])
+    return torch.cat((mm(Rt, F[..., :3, :]), mm(Rt, ang)), dim=-2)
 
 
 def vec(fn, R: Tensor, p: Tensor, y: Tensor) -> Tensor:
@@ -219,12 +247,12 @@ def vec(fn, R: Tensor, p: Tensor, y: Tensor) -> Tensor:
 
 def rot(R: Tensor, x: Tensor) -> Tensor:
     """``R @ x`` for 3-vectors x (*, 3)."""
-    return (R @ x[..., None])[..., 0]
+    return mm(R, x[..., None])[..., 0]
 
 
 def rot_T(R: Tensor, x: Tensor) -> Tensor:
     """``R^T @ x`` for 3-vectors x (*, 3)."""
-    return (x[..., None, :] @ R)[..., 0, :]
+    return mm(x[..., None, :], R)[..., 0, :]
 
 
 def A_vec(R: Tensor, p: Tensor, x: Tensor) -> Tensor:
@@ -244,7 +272,7 @@ def A_inv_rows(R: Tensor, p: Tensor, X: Tensor) -> Tensor:
     Row-vector form ``x^T R`` of :func:`A_inv_vec`, so one matrix product serves all k rows.
     """
     lin = X[..., :3] - cross(p[..., None, :], X[..., 3:])
-    return torch.cat((lin @ R, X[..., 3:] @ R), dim=-1)
+    return torch.cat((mm(lin, R), mm(X[..., 3:], R)), dim=-1)
 
 
 def A_invT_vec(R: Tensor, p: Tensor, f: Tensor) -> Tensor:
@@ -323,7 +351,7 @@ def so3_exp(q: Tensor) -> Tensor:
     alpha, a, _ = so3_coefficients((q * q).sum(-1))
     Q = skew(q)
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
-    return eye + alpha[..., None, None] * Q + a[..., None, None] * (Q @ Q)
+    return eye + alpha[..., None, None] * Q + a[..., None, None] * mm(Q, Q)
 
 
 def so3_right_jacobian(q: Tensor) -> Tensor:
@@ -357,7 +385,7 @@ def so3_right_jacobian_inv(q: Tensor) -> Tensor:
     c = torch.where(small, series, big)[..., None, None]
     Q = skew(q)
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
-    return eye + 0.5 * Q + c * (Q @ Q)
+    return eye + 0.5 * Q + c * mm(Q, Q)
 
 
 def so3_right_jacobian_jet(
@@ -367,28 +395,32 @@ def so3_right_jacobian_jet(
 
     Equals ``jacfwd`` twice in t of ``so3_right_jacobian(q + qd t + qdd t^2 / 2)`` at t = 0
     (ERRATA sec. 6: J_r-dot and J_r-double-dot of the jet map).  q, qd, qdd: (*, 3);
-    pass ``qd=None`` for J_r alone.  Returns (*, 3, 3) tensors (None where not requested).
+    pass ``qd=None`` for J_r alone and ``qdd=None`` for ``(J_r, dJ_r/dt)``.  Returns
+    (*, 3, 3) tensors (None where not requested).
     """
     s = (q * q).sum(-1)
     _, a, b = (c[..., None, None] for c in so3_coefficients(s))
     Q = skew(q)
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
-    QQ = Q @ Q
+    QQ = mm(Q, Q)
     J = eye - a * Q + b * QQ
     if qd is None:
         return J, None, None
     _, a1, b1 = (c[..., None, None] for c in so3_coefficients(s, 1))
-    _, a2, b2 = (c[..., None, None] for c in so3_coefficients(s, 2))
     sd = (2 * (q * qd).sum(-1))[..., None, None]
-    sdd = (2 * ((qd * qd).sum(-1) + (q * qdd).sum(-1)))[..., None, None]
     ad, bd = a1 * sd, b1 * sd
-    add, bdd = a2 * sd**2 + a1 * sdd, b2 * sd**2 + b1 * sdd
-    Qd, Qdd = skew(qd), skew(qdd)
-    QdQ = Qd @ Q + Q @ Qd
+    Qd = skew(qd)
+    QdQ = mm(Qd, Q) + mm(Q, Qd)
     Jd = -ad * Q - a * Qd + bd * QQ + b * QdQ
+    if qdd is None:
+        return J, Jd, None
+    _, a2, b2 = (c[..., None, None] for c in so3_coefficients(s, 2))
+    sdd = (2 * ((qd * qd).sum(-1) + (q * qdd).sum(-1)))[..., None, None]
+    add, bdd = a2 * sd**2 + a1 * sdd, b2 * sd**2 + b1 * sdd
+    Qdd = skew(qdd)
     Jdd = (
         -add * Q - 2 * ad * Qd - a * Qdd
-        + bdd * QQ + 2 * bd * QdQ + b * (Qdd @ Q + 2 * (Qd @ Qd) + Q @ Qdd)
+        + bdd * QQ + 2 * bd * QdQ + b * (mm(Qdd, Q) + 2 * mm(Qd, Qd) + mm(Q, Qdd))
     )
     return J, Jd, Jdd
 

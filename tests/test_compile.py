@@ -1,0 +1,48 @@
+"""torch.compile: the batched functions trace as one graph and compile to the same values.
+
+``fullgraph=True`` makes any graph break an error.  ``backend="aot_eager"`` traces through
+dynamo and AOT autograd (so the code paths taken only under ``torch.compile`` run) without
+inductor's code generation, which keeps these tests fast.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from robots import random_state, rel_err, tree
+
+import torchcmtm as tc
+
+pytestmark = pytest.mark.slow
+
+CASES = {
+    "torque_jacobian": lambda m, q, qd, qdd, w: tuple(
+        tc.torque_jacobian(m, q, qd, qdd, chunk_size=None)),
+    "torque_jacobian_q": lambda m, q, qd, qdd, w: tuple(
+        tc.torque_jacobian(m, q, qd, qdd, coords="q", chunk_size=None)),
+    "torque_vjp_q": lambda m, q, qd, qdd, w: tuple(
+        tc.torque_vjp(m, q, qd, qdd, w, coords="q", chunk_size=None)),
+    "joint_wrench_jacobian": lambda m, q, qd, qdd, w: tuple(
+        tc.joint_wrench_jacobian(m, q, qd, qdd)),
+    "link_motion_jacobian": lambda m, q, qd, qdd, w: tuple(
+        tc.link_motion_jacobian(m, q, qd, qdd, coords="q")),
+    "inverse_dynamics": lambda m, q, qd, qdd, w: (tc.inverse_dynamics(m, q, qd, qdd).tau,),
+}
+
+
+@pytest.fixture(scope="module")
+def problem():
+    model = tree("floating_branched", seed=3)[0]
+    q, qd, qdd = random_state(model, seed=4, batch=(5,))
+    w = torch.randn(5, model.nv, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    return model, (q, qd, qdd, w)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_compiles_to_one_graph_equal_to_eager(problem, name):
+    model, x = problem
+    torch._dynamo.reset()
+    fn = torch.compile(lambda *a: CASES[name](model, *a), backend="aot_eager", fullgraph=True)
+    for got, want in zip(fn(*x), CASES[name](model, *x), strict=True):
+        assert got.shape == want.shape
+        assert rel_err(got, want) < 1e-13
