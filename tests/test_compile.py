@@ -46,3 +46,15 @@ def test_compiles_to_one_graph_equal_to_eager(problem, name):
     for got, want in zip(fn(*x), CASES[name](model, *x), strict=True):
         assert got.shape == want.shape
         assert rel_err(got, want) < 1e-13
+
+
+def test_compiled_motion_cross_product_equals_the_operator():
+    """The cross-product form that ``matmul_motion_cross`` takes under compile is X @ [v .]."""
+    from torchcmtm.spatial import matmul_motion_cross, motion_cross
+
+    g = torch.Generator().manual_seed(2)
+    X = torch.randn(4, 3, 5, 6, dtype=torch.float64, generator=g)
+    v = torch.randn(4, 3, 6, dtype=torch.float64, generator=g)
+    torch._dynamo.reset()
+    compiled = torch.compile(matmul_motion_cross, backend="aot_eager", fullgraph=True)
+    assert rel_err(compiled(X, v), X @ motion_cross(v)) < 1e-15

@@ -122,12 +122,16 @@ def motion_cross(v: Tensor) -> Tensor:
 
 
 def matmul_motion_cross(X: Tensor, v: Tensor) -> Tensor:
-    """``X @ [v .]`` (eq. 8) for rows X (*, n, 6) and a twist v (*, 6), without the operator.
+    """``X @ [v .]`` (eq. 8) for rows X (*, n, 6) and a twist v (*, 6).
 
-    With ``[v .] = [[W, V], [O, W]]`` and ``x^T [w x] = (x x w)^T`` for each row x, the
-    product is ``[X_a x w, X_a x v_lin + X_b x w]`` (row-wise cross products of the linear
-    and angular halves ``X_a``, ``X_b``): three cross products instead of a 6x6 matmul.
+    Eager: a batched matmul with the operator (on CPUs it uses the intra-op threads, the
+    cross products below do not).  Under ``torch.compile``: with ``[v .] = [[W, V], [O, W]]``
+    and ``x^T [w x] = (x x w)^T`` for each row x, the product is
+    ``[X_a x w, X_a x v_lin + X_b x w]`` (row-wise cross products of the linear and angular
+    halves ``X_a``, ``X_b``), elementwise work that inductor fuses.
     """
+    if not torch.compiler.is_compiling():
+        return X @ motion_cross(v)
     w, lin = v[..., None, 3:], v[..., None, :3]
     Xa, Xb = X[..., :3], X[..., 3:]
     return torch.cat((cross(Xa, w), cross(Xa, lin) + cross(Xb, w)), dim=-1)
