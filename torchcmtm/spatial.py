@@ -81,11 +81,12 @@ def _constant(name: str, like: Tensor) -> Tensor:
 
 
 def mm(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` for batches of 3x3 (or smaller) factors a (*, n, k), b (*, k, m), k <= 3.
+    """``a @ b`` for batches of small matrices a (*, n, k), b (*, k, m), broadcasting.
 
-    Eager: ``torch.matmul``.  Under ``torch.compile``: the k products broadcast and summed,
-    which inductor fuses with the surrounding elementwise work (a batched matmul is an
-    external kernel that does not fuse and is slow for 3x3 factors).
+    Eager: ``torch.matmul``.  Under ``torch.compile`` with ``k <= 3``: the k products
+    broadcast and summed, which inductor fuses with the surrounding elementwise work (a
+    batched matmul is an external kernel that does not fuse and is slow for 3x3 factors;
+    for larger k the fused reductions would recompute their inputs, so matmul stays).
     """
     if torch.compiler.is_compiling() and a.shape[-1] <= 3:
         return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
