@@ -343,3 +343,30 @@ def test_large_rotation_vectors_are_periodic():
     k1, k2 = forward_kinematics(model, q), forward_kinematics(model, q2)
     close(k1.R, k2.R, 1e-14)
     close(k1.p, k2.p, 1e-14)
+
+
+@pytest.mark.parametrize("name", ["serial_revolute", "serial_spherical", "branched_mixed",
+                                  "floating_branched"])
+def test_subtree_and_ancestor_sums_match_the_ancestor_table(name):
+    """The level-wise subtree and ancestor sums equal their definitions (eq. 33)."""
+    from torchcmtm.kinematics import ancestor_sum, subtree_sum
+
+    model = rb.tree(name)[0]
+    L = model.n_links
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(3, L, 7, dtype=torch.float64, generator=g)
+    up = torch.randn(3, L, 7, dtype=torch.float64, generator=g)
+    anc = model.ancestors.to(torch.float64)               # anc[j, k]: k in P^(j)
+    strict = anc - torch.eye(L, dtype=torch.float64)
+    want = torch.einsum("kj,bkf->bjf", anc, x)            # sum over the subtree of j
+    want_up = want + torch.einsum("kj,bkf->bjf", strict, up)  # x_up of strict descendants
+    want_anc = torch.einsum("jk,bkf->bjf", strict, x)     # sum over strict ancestors
+    assert torch.allclose(subtree_sum(model, x, -2), want, rtol=0, atol=1e-14)
+    assert torch.allclose(subtree_sum(model, x, -2, up), want_up, rtol=0, atol=1e-14)
+    assert torch.allclose(ancestor_sum(model, x, -2), want_anc, rtol=0, atol=1e-14)
+    # links along another dimension
+    xt, upt = x.movedim(1, -1), up.movedim(1, -1)
+    assert torch.allclose(subtree_sum(model, xt, -1, upt), want_up.movedim(1, -1), rtol=0,
+                          atol=1e-14)
+    assert torch.allclose(ancestor_sum(model, xt, -1), want_anc.movedim(1, -1), rtol=0,
+                          atol=1e-14)
