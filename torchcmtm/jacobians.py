@@ -372,22 +372,23 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
     batch = torch.broadcast_shapes(q.shape[:-1], qdot.shape[:-1], qddot.shape[:-1])
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
     qd, qdd = qdot, qddot
-    for i, t in enumerate(model.joint_types):
-        if t not in (JointType.SPHERICAL, JointType.FREE):
+    for t in (JointType.SPHERICAL, JointType.FREE):       # all joints of a type at once
+        if t not in model.type_dofs:
             continue
-        sl = slice(model.v_start[i], model.v_start[i] + model.link_nv[i])
-        r, rd, rdd = q[..., sl][..., -3:], qdot[..., sl][..., -3:], qddot[..., sl][..., -3:]
+        idx = model.type_dofs[t]                                     # (n, k)
+        qi, qdi, qddi = q[..., idx], qdot[..., idx], qddot[..., idx]  # (*B, n, k)
+        r, rd, rdd = qi[..., -3:], qdi[..., -3:], qddi[..., -3:]
         Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
-        w = (Jr @ rd[..., None])[..., 0]
-        wd = (Jr @ rdd[..., None] + Jrd @ rd[..., None])[..., 0]
+        w = rot(Jr, rd)
+        wd = rot(Jr, rdd) + rot(Jrd, rd)
         if t == JointType.FREE:
             Rt = so3_exp(r).mT
-            pd, pdd = qdot[..., sl][..., :3], qddot[..., sl][..., :3]
-            vl = (Rt @ pd[..., None])[..., 0]
-            vld = (Rt @ pdd[..., None])[..., 0] - cross(w, vl)
+            vl = rot(Rt, qdi[..., :3])
+            vld = rot(Rt, qddi[..., :3]) - cross(w, vl)
             w, wd = torch.cat((vl, w), -1), torch.cat((vld, wd), -1)
-        qd = torch.cat((qd[..., :sl.start], w, qd[..., sl.stop:]), -1)
-        qdd = torch.cat((qdd[..., :sl.start], wd, qdd[..., sl.stop:]), -1)
+        flat = idx.flatten()
+        qd = qd.index_copy(-1, flat, w.flatten(-2))
+        qdd = qdd.index_copy(-1, flat, wd.flatten(-2))
     return qd, qdd
 
 
@@ -499,12 +500,21 @@ def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_
     return ell, a, _column_matrix(cols.rho, slice(1, 3)), Psi
 
 
-def _state_batch(model: Model, batch, g, f_ext):
+def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
+                     chunk_size: int | None):
+    """``run(model, **vectors, base_acc, f_ext)`` over chunks of the batch (``_batching``).
+
+    ``vectors`` are (*B, n) inputs; gravity becomes the base acceleration; ``chunk_size``
+    -1 picks :func:`~torchcmtm._batching.default_chunk`.
+    """
+    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
     if g is not None:
         batch = torch.broadcast_shapes(batch, g.shape[:-1])
     if f_ext is not None:
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
-    return batch
+    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
+    return in_chunks(run, model, dict(vectors, base_acc=g, f_ext=f_ext),
+                     dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk)
 
 
 def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -549,11 +559,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
 
-    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
-    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
-    return in_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, base_acc=g, f_ext=f_ext),
-                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2),
-                     _state_batch(model, batch, g, f_ext), chunk)
+    return _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
+                            chunk_size)
 
 
 def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, grad: Tensor,
@@ -598,11 +605,8 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
             vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))
         return vjp
 
-    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
-    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
-    return in_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, base_acc=g, f_ext=f_ext, grad=grad),
-                     dict(q=1, qd=1, qdd=1, base_acc=1, f_ext=2, grad=1),
-                     _state_batch(model, batch, g, f_ext), chunk)
+    return _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, grad=grad), batch, gravity,
+                            f_ext, chunk_size)
 
 
 def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
