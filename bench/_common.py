@@ -182,6 +182,20 @@ def random_state(model: torchcmtm.Model, batch: Sequence[int], seed: int = 0):
 # --- results -----------------------------------------------------------------------------
 
 
+def result_stem(name: str, threads: int, tag: str | None = None) -> str:
+    """File stem of a run: ``name[_tag][_t<threads>]`` (no thread suffix for the default 2)."""
+    return name + (f"_{tag}" if tag else "") + (f"_t{threads}" if threads != 2 else "")
+
+
+def save_results(stem: str, rows: list[dict], meta: dict,
+                 plot: Callable[[list[dict], Path], None]) -> tuple[Path, Path, Path]:
+    """:func:`write_results` plus the run's plot, ``results/<stem>.png``."""
+    csv_path, json_path = write_results(stem, rows, meta)
+    png = csv_path.with_suffix(".png")
+    plot(rows, png)
+    return csv_path, json_path, png
+
+
 def write_results(stem: str, rows: list[dict], meta: dict) -> tuple[Path, Path]:
     """``results/<stem>.csv`` (one row per measurement) and ``results/<stem>.json``."""
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ import math
 import time
 
 import torch
-from _common import machine_info, measure, print_table, set_threads, write_results
+from _common import machine_info, measure, print_table, result_stem, save_results, set_threads
 from conventional import conventional_torque_jacobian
 
 import torchcmtm
@@ -185,12 +185,8 @@ def main() -> None:
     print_table(fit, ["batch", "N_range", "slope_cmtm", "slope_conventional", "ratio_at_N128"],
                 title="log-log slopes (targets: CMTM <= 1.2, conventional >= 1.8, "
                       "ratio at N=128 >= 10)")
-    stem = "fig2_scaling_quick" if args.quick else "fig2_scaling"
-    if threads != 2:
-        stem += f"_t{threads}"
-    csv_path, json_path = write_results(stem, rows, meta)
-    png = csv_path.with_suffix(".png")
-    plot(rows, png)
+    csv_path, json_path, png = save_results(
+        result_stem("fig2_scaling", threads, "quick" if args.quick else None), rows, meta, plot)
     print(f"\nwrote {csv_path}, {json_path}, {png} in {meta['wall_s']:.0f} s")
 
 

@@ -25,7 +25,7 @@ import argparse
 import time
 
 import torch
-from _common import machine_info, measure, print_table, set_threads, write_results
+from _common import machine_info, measure, print_table, result_stem, save_results, set_threads
 
 import torchcmtm
 from torchcmtm.layers import inverse_dynamics_ad
@@ -166,12 +166,8 @@ def main() -> None:
           f"{meta['autograd/analytical_backward']:.2f}x per backward; gradients differ by "
           f"{check['grad_max_abs_diff']:.3g} (scale {check['grad_scale']:.3g})")
     assert check["grad_max_abs_diff"] <= 1e-8 * max(1.0, check["grad_scale"]), check
-    stem = "optim_step_quick" if args.quick else "optim_step"
-    if threads != 2:
-        stem += f"_t{threads}"
-    csv_path, json_path = write_results(stem, rows, meta)
-    png = csv_path.with_suffix(".png")
-    plot(rows, png)
+    csv_path, json_path, png = save_results(
+        result_stem("optim_step", threads, "quick" if args.quick else None), rows, meta, plot)
     print(f"wrote {csv_path}, {json_path}, {png}")
 
 

@@ -56,6 +56,8 @@ from _common import (
     measure,
     print_table,
     random_state,
+    result_stem,
+    save_results,
     set_threads,
     synchronizer,
     write_results,
@@ -525,8 +527,7 @@ def main() -> None:
         meta["memory_method"] = MEMORY_METHOD
         print_table(mem, ["robot", "method", "batch", "peak_MiB"],
                     title="peak memory growth (float64)")
-        stem = "throughput_memory" + (f"_t{threads}" if threads != 2 else "")
-        print(f"wrote {write_results(stem, mem, meta)}")
+        print(f"wrote {write_results(result_stem('throughput_memory', threads), mem, meta)}")
         return
     meta["agreement_max_abs_diff"] = {r: check_agreement(r, device) for r in args.robots}
     rows = run_timings(args, device)
@@ -551,14 +552,9 @@ def main() -> None:
     print()
     print("agreement with the analytical Jacobian (max abs diff):",
           json.dumps(meta["agreement_max_abs_diff"], indent=1))
-    stem = "throughput_quick" if args.quick else "throughput"
-    if args.compile and not args.quick:
-        stem += "_compile"
-    if threads != 2:
-        stem += f"_t{threads}"
-    csv_path, json_path = write_results(stem, rows, meta)
-    png = csv_path.with_suffix(".png")
-    plot(rows, png)
+    tag = "quick" if args.quick else "compile" if args.compile else None
+    csv_path, json_path, png = save_results(result_stem("throughput", threads, tag), rows, meta,
+                                            plot)
     print(f"\nwrote {csv_path}, {json_path}, {png} in {meta['wall_s']:.0f} s "
           f"(load average now {os.getloadavg()})")
 
