@@ -74,6 +74,7 @@ from .spatial import (
     rot,
     skew,
     so3_exp,
+    so3_right_jacobian,
     so3_right_jacobian_inv,
     so3_right_jacobian_jet,
 )
@@ -337,6 +338,32 @@ def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGr
         groups.append(_JetGroup(idx, Jq, Jqd + Vs @ Jq, Jqdd + Vsd @ Jq + Vs @ Jqd,
                                 2 * Jqd + Vs @ Jq, qdi, qddi))
     return groups
+
+
+def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> Tensor:
+    """Re-express columns w.r.t. ``d theta`` as columns w.r.t. the entries of q.
+
+    ``d theta = J(q) dq`` on spherical and free joints (``J = J_r(r)``, or
+    ``blkdiag(R^T, J_r(r))`` for a free joint: the ``J`` of :func:`coordinate_jet`), so
+    ``X_q = X_theta J`` there; other DoFs are unchanged.  Joint by joint, with only ``J``
+    computed.  q (*B, nq); X (*B, *rows, nv) with ``n_rows`` row dimensions.
+    """
+    for t in (JointType.SPHERICAL, JointType.FREE):
+        if t not in model.type_dofs:
+            continue
+        idx = model.type_dofs[t]                                      # (n, k)
+        r = q[..., idx][..., -3:]
+        J = so3_right_jacobian(r)                                     # (*B, n, 3, 3)
+        if t == JointType.FREE:
+            O = torch.zeros_like(J)
+            J = torch.cat((torch.cat((so3_exp(r).mT, O), -1), torch.cat((O, J), -1)), -2)
+        J = J.reshape(J.shape[:-3] + (1,) * n_rows + J.shape[-3:])
+        flat = idx.flatten()
+        cols = X.index_select(-1, flat).unflatten(-1, idx.shape)[..., None, :]  # (.., n, 1, k)
+        new = (cols @ J)[..., 0, :].flatten(-2)
+        shape = torch.broadcast_shapes(X.shape[:-1], new.shape[:-1])
+        X = X.expand(shape + X.shape[-1:]).index_copy(-1, flat, new.expand(shape + (flat.numel(),)))
+    return X
 
 
 def _to_q_coords(jac: Jacobian, jet: CoordinateJet | None) -> Jacobian:

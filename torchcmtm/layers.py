@@ -26,7 +26,7 @@ from .dynamics import GRAVITY, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
-    coordinate_jet,
+    _theta_columns_to_q,
     joint_wrench_jacobian,
     torque_jacobian,
     torque_vjp,
@@ -162,10 +162,8 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
                for n in N]
     else:
         jac = list(torque_jacobian(model, q, psi, psid, coords, gravity=gravity, f_ext=f_ext))
-    jet = coordinate_jet(model, q, qd, qdd) if coords == "tangent" else None
-    if jet is not None:
-        chained = jac[0].index_select(-1, jet.dofs) @ jet.J
-        jac[0] = jac[0].index_copy(-1, jet.dofs, chained)
+    if coords == "tangent":
+        jac[0] = _theta_columns_to_q(model, q, jac[0], n_rows=1)
     return jac
 
 
@@ -178,10 +176,8 @@ def _state_vjp(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
     """
     psi, psid = (qd, qdd) if coords == "tangent" else velocity_from_qdot(model, q, qd, qdd)
     vjp = list(torque_vjp(model, q, psi, psid, g, coords, gravity=gravity, f_ext=f_ext))
-    jet = coordinate_jet(model, q, qd, qdd) if coords == "tangent" else None
-    if jet is not None:
-        chained = (vjp[0].index_select(-1, jet.dofs)[..., None, :] @ jet.J)[..., 0, :]
-        vjp[0] = vjp[0].index_copy(-1, jet.dofs, chained)
+    if coords == "tangent":
+        vjp[0] = _theta_columns_to_q(model, q, vjp[0])
     return vjp
 
 

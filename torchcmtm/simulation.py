@@ -38,7 +38,13 @@ from torch import Tensor, nn
 
 from ._checks import _tensor, as_state
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
-from .jacobians import COORDS, coordinate_jet, torque_jacobian, velocity_from_qdot
+from .jacobians import (
+    COORDS,
+    _theta_columns_to_q,
+    coordinate_jet,
+    torque_jacobian,
+    velocity_from_qdot,
+)
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .layers import PARAMS, ModelModule, _gravity_tensor, _robot, _with_params
 from .model import JointType, Model
@@ -242,10 +248,7 @@ class ForwardDynamicsFunction(torch.autograd.Function):
         lam = (g @ der.dtau).squeeze(-2)
         gq = (g @ der.dq).squeeze(-2)
         if coords == "tangent":
-            jet = coordinate_jet(model, q, psi, psidot)
-            if jet is not None:
-                chained = (gq.index_select(-1, jet.dofs).unsqueeze(-2) @ jet.J).squeeze(-2)
-                gq = gq.index_copy(-1, jet.dofs, chained)
+            gq = _theta_columns_to_q(model, q, gq)
         out = [gq.sum_to_size(q.shape) if need[0] else None,
                (g @ der.dqd).squeeze(-2).sum_to_size(qd.shape) if need[1] else None,
                lam.sum_to_size(tau.shape) if need[2] else None]
