@@ -149,7 +149,7 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     Mtot = Mh.index_select(-3, roots).sum(-3)
     m = Mtot[..., 0, 0]
     c = torch.stack((Mtot[..., 5, 1], Mtot[..., 3, 2], Mtot[..., 4, 0]), dim=-1) / m[..., None]
-    a = world_axes(model, kin)
+    a = world_axes(model, kin.R, kin.p)
     A_O = (Mh[..., model.dof_link, :, :] @ a[..., None])[..., 0].mT         # (*B, 6, nv)
     h_O = hh.index_select(-2, roots).sum(-2)
     hdot_O = Fh.index_select(-2, roots).sum(-2)

@@ -43,32 +43,28 @@ from torch import Tensor
 from ._batching import default_chunk, in_chunks
 from ._checks import as_state, as_vector
 from .cmtm import joint_variation_world, local_variation
-from .dynamics import (
-    GRAVITY,
-    check_f_ext,
-    inverse_dynamics,
-    joint_forces,
-    link_forces,
-    world_inertias,
-)
+from .dynamics import GRAVITY, check_f_ext
 from .kinematics import (
     Kinematics,
+    WorldMotion,
     ancestor_sum,
     base_acceleration,
-    kinematics,
     subtree_sum,
-    world_axes,
+    world_motion,
 )
 from .model import JointType, Model
 from .spatial import (
+    A_inv_vec,
     A_invT_vec,
     A_vec,
     apply_A_T,
     cross,
+    cross_motion_T,
     force_cross,
     force_cross_vec,
     inertia_apply,
     inertia_matrix_from_params,
+    inertia_transform,
     matmul_motion_cross,
     motion_cross,
     rot,
@@ -96,28 +92,11 @@ class Jacobian(NamedTuple):
 # --- shared building blocks ------------------------------------------------------------------
 
 
-class _Columns(NamedTuple):
-    """World-frame quantities shared by the Jacobian families.
-
-    a (*B, nv, 6): world axes ``A_k K`` of every DoF.
-    rho (*B, nv, 3, 3, 6): :func:`~torchcmtm.cmtm.joint_variation_world` of every DoF.
-    nu (*B, L, 6): world twists ``A_j v_j``; sigma (*B, L, 6): world joint twists.
-    """
-
-    a: Tensor
-    rho: Tensor
-    nu: Tensor
-    sigma: Tensor
-
-
-def _columns(model: Model, kin: Kinematics) -> _Columns:
-    R, p, dl = kin.R, kin.p, model.dof_link
-    nu, sigma = A_vec(R, p, kin.v), A_vec(R, p, kin.v_rel)
-    alpha, varsigma = A_vec(R, p, kin.vd), A_vec(R, p, kin.a_rel)
-    a = world_axes(model, kin)
-    rho = joint_variation_world(a, nu[..., dl, :], sigma[..., dl, :], alpha[..., dl, :],
-                                varsigma[..., dl, :])
-    return _Columns(a, rho, nu, sigma)
+def _variations(model: Model, wm: WorldMotion) -> Tensor:
+    """:func:`~torchcmtm.cmtm.joint_variation_world` of every DoF, (*B, nv, 3, 3, 6)."""
+    dl = model.dof_link
+    return joint_variation_world(wm.a, wm.nu[..., dl, :], wm.sigma[..., dl, :],
+                                 wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
 
 
 def _column_matrix(rho: Tensor, blocks: slice) -> Tensor:
@@ -137,41 +116,53 @@ class _Composite(NamedTuple):
     G: Tensor
 
 
-def _world_links(model: Model, kin: Kinematics, nu: Tensor):
-    """World-frame inertia (origin form), its 6x6 matrix, momentum and ``[nu .]^T M``.
+def _world_links(model: Model, R: Tensor, p: Tensor, nu: Tensor):
+    """World-frame inertia (origin form), momentum ``mu = M^w nu`` and ``Q = [nu .]^T M^w``.
 
-    ``M`` is symmetric, so ``[nu .]^T M = (M [nu .])^T``.
+    ``M`` is symmetric, so ``[nu .]^T M = (M [nu .])^T``.  R, p, nu: world poses and twists.
     """
-    m, h, Ibar = world_inertias(model, kin)
-    M = inertia_matrix_from_params(m, h, Ibar)
+    m, h, Ibar = inertia_transform(R, p, *model.inertia_params())
+    m = m.expand(R.shape[:-2])
     mu = inertia_apply(m, h, Ibar, nu)
-    Q = matmul_motion_cross(M, nu).mT
-    return m, h, Ibar, M, mu, Q
+    Q = matmul_motion_cross(inertia_matrix_from_params(m, h, Ibar), nu).mT
+    return m, h, Ibar, mu, Q
 
 
-def _link_blocks(model: Model, kin: Kinematics, nu: Tensor) -> _Composite:
+def _link_blocks(model: Model, wm: WorldMotion) -> _Composite:
     """``M^w_j`` and ``G^w_j = D^w_j - M^w_j [nu_j .]`` of each single link (eqs. 15, 62)."""
-    m, h, Ibar, M, mu, Q = _world_links(model, kin, nu)
-    return _Composite(m, h, Ibar, M, -force_cross(mu) - Q - Q.mT)
+    m, h, Ibar, mu, Q = _world_links(model, wm.R, wm.p, wm.nu)
+    return _Composite(m, h, Ibar, inertia_matrix_from_params(m, h, Ibar),
+                      -force_cross(mu) - Q - Q.mT)
 
 
-def _composite(model: Model, kin: Kinematics, nu: Tensor, sigma: Tensor) -> _Composite:
-    """Composite blocks ``M^_j``, ``G^_j`` of eqs. (97)-(98) in the world frame.
+def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | None = None,
+               f_ext: Tensor | None = None) -> tuple[_Composite, Tensor | None]:
+    """Composite blocks ``M^_j``, ``G^_j`` of eqs. (97)-(98) and the joint wrenches, world frame.
 
     In the world frame the recursion is a subtree sum: ``M^^w_j = sum_{k in C^(j)} M^w_k``
     and ``D^^w_j = -[mu^_j .] - sum_{k in C^(j)} [nu_k .]^T M^w_k - sum_{k in C(j)} M^^w_k
     [sigma_k .]`` with the momenta ``mu_k = M^w_k nu_k`` (eq. 15 corrected, summed) and the
-    world joint twists ``sigma_k``.  Two level-by-level passes from the leaves: the additive
-    inertia and momentum first, then the 6x6 terms that need the composite inertia.
+    world joint twists ``sigma_k = nu_k - nu_{p(k)}``.  Expanding ``M^^w_k`` and telescoping
+    the ``sigma`` along each path gives ``sum_{k in C(j)} M^^w_k [sigma_k .] = sum_{i in
+    C^(j)} M^w_i [nu_i .] - M^^w_j [nu_j .]``, so ``G^^w_j = D^^w_j - M^^w_j [nu_j .] =
+    sum_{i in C^(j)} G^w_i``: the composite G is the subtree sum of the single-link G of
+    :func:`_link_blocks`.
+
+    With the world accelerations ``alpha`` the same pass sums the link wrenches of eq. (13),
+    ``M^w alpha - [nu .]^T mu - A^{-T} f_ext``, into the joint wrenches of eq. (38) in the
+    world frame, ``A_j^{-T} f_j^{p(j)}`` (*B, L, 6); otherwise the second result is None.
     """
-    m, h, Ibar, _, mu, Q = _world_links(model, kin, nu)
-    packed = torch.cat((m[..., None], h, Ibar.flatten(-2), mu), dim=-1)     # (*B, L, 19)
-    m, h, Ibar, mu = subtree_sum(model, packed, -2).split((1, 3, 9, 6), dim=-1)
-    m, Ibar = m[..., 0], Ibar.unflatten(-1, (3, 3))
-    M = inertia_matrix_from_params(m, h, Ibar)
-    P = matmul_motion_cross(M, sigma).flatten(-2)                          # M^_k [sigma_k .]
-    Qh = subtree_sum(model, Q.flatten(-2), -2, P).unflatten(-1, (6, 6))
-    return _Composite(m, h, Ibar, M, -force_cross(mu) - Qh - matmul_motion_cross(M, nu))
+    m, h, Ibar, mu, Q = _world_links(model, R, p, nu)
+    parts = [m[..., None], h, Ibar.flatten(-2), mu, Q.flatten(-2)]
+    if alpha is not None:
+        f = inertia_apply(m, h, Ibar, alpha) - cross_motion_T(nu, mu)
+        parts.append(f if f_ext is None else f - A_invT_vec(R, p, f_ext))
+    sizes = [x.shape[-1] for x in parts]
+    m, h, Ibar, mu, Q, *f = subtree_sum(model, torch.cat(parts, dim=-1), -2).split(sizes, -1)
+    m, Ibar, Q = m[..., 0], Ibar.unflatten(-1, (3, 3)), Q.unflatten(-1, (6, 6))
+    comp = _Composite(m, h, Ibar, inertia_matrix_from_params(m, h, Ibar),
+                      -force_cross(mu) - Q - Q.mT)
+    return comp, (f[0] if f else None)
 
 
 def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
@@ -179,25 +170,25 @@ def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Ten
 
     Returns three (*B, L, 6, 6) tensors; ``A_j^T M^w A_j`` is the paper's local ``M^_j``.
     """
-    cols = _columns(model, kin)
-    c = _composite(model, kin, cols.nu, cols.sigma)
-    return c.M, c.G + matmul_motion_cross(c.M, cols.nu), c.G
+    nu = A_vec(kin.R, kin.p, kin.v)
+    c, _ = _composite(model, kin.R, kin.p, nu)
+    return c.M, c.G + matmul_motion_cross(c.M, nu), c.G
 
 
-def _descendant_columns(model: Model, kin: Kinematics, cols: _Columns, comp: _Composite,
-                        f_joint: Tensor) -> Tensor:
+def _descendant_columns(model: Model, a: Tensor, rho: Tensor, comp: _Composite,
+                        f_world: Tensor) -> Tensor:
     """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, 6, 3 nv).
 
     The second case of eq. (78) with eq. (74) corrected, in the world frame:
-    ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a`` (the last term for d theta only).
+    ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a`` (the last term for d theta only), with
+    the world axes ``a`` (*B, nv, 6), the variations ``rho`` of :func:`_variations` and the
+    world joint wrenches ``f_world`` (*B, L, 6).
     """
     dl = model.dof_link
-    a, rho = cols.a, cols.rho
     G = comp.G[..., dl, :, :]
     m, h, Ibar = comp.m[..., dl], comp.h[..., dl, :], comp.Ibar[..., dl, :, :]
-    f_world = A_invT_vec(kin.R, kin.p, f_joint)[..., dl, :]
     psi_theta = (rot(G, rho[..., 0, 1, :]) + 2 * inertia_apply(m, h, Ibar, rho[..., 0, 2, :])
-                 - force_cross_vec(f_world, a))
+                 - force_cross_vec(f_world[..., dl, :], a))
     psi_psi = rot(G, a) + 2 * inertia_apply(m, h, Ibar, rho[..., 1, 2, :])
     psi_psidot = inertia_apply(m, h, Ibar, a)
     return torch.cat([x.mT for x in (psi_theta, psi_psi, psi_psidot)], dim=-1)
@@ -443,18 +434,19 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    C = _column_matrix(_columns(model, kin).rho, slice(None)).unsqueeze(-3)  # (*B,1,18,3nv)
-    dx = local_variation(kin.R[..., sel, :, :], kin.p[..., sel, :], kin.v[..., sel, :], C)
+    C = _column_matrix(_variations(model, wm), slice(None)).unsqueeze(-3)  # (*B,1,18,3nv)
+    R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
+    dx = local_variation(R, p, A_inv_vec(R, p, wm.nu[..., sel, :]), C)
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
     jac = _split(_masked(mask, dx))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
-def _to_local_wrench(kin: Kinematics, sel: Tensor, W: Tensor) -> Tensor:
+def _to_local_wrench(wm: WorldMotion, sel: Tensor, W: Tensor) -> Tensor:
     """World wrench columns (*B, n, 6, m) to the frames of links ``sel``: ``A_j^T W``."""
-    return apply_A_T(kin.R[..., sel, :, :], kin.p[..., sel, :], W)
+    return apply_A_T(wm.R[..., sel, :, :], wm.p[..., sel, :], W)
 
 
 def _pair_blocks(model: Model, sel: Tensor, comp: _Composite, C23: Tensor) -> Tensor:
@@ -475,12 +467,11 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    cols = _columns(model, kin)
-    blocks = _pair_blocks(model, sel, _link_blocks(model, kin, cols.nu),
-                          _column_matrix(cols.rho, slice(1, 3)))
-    jac = _split(_to_local_wrench(kin, sel, blocks))
+    blocks = _pair_blocks(model, sel, _link_blocks(model, wm),
+                          _column_matrix(_variations(model, wm), slice(1, 3)))
+    jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
@@ -497,16 +488,15 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    dyn = inverse_dynamics(model, q, qd, qdd, gravity, f_ext)
-    kin = dyn.kin
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    cols = _columns(model, kin)
-    comp = _composite(model, kin, cols.nu, cols.sigma)
-    blocks = _pair_blocks(model, sel, comp, _column_matrix(cols.rho, slice(1, 3)))
+    rho = _variations(model, wm)
+    comp, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
+    blocks = _pair_blocks(model, sel, comp, _column_matrix(rho, slice(1, 3)))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
-    Psi = _descendant_columns(model, kin, cols, comp, dyn.f_joint).unsqueeze(-3)
+    Psi = _descendant_columns(model, wm.a, rho, comp, f_joint).unsqueeze(-3)
     blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
-    jac = _split(_to_local_wrench(kin, sel, blocks))
+    jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
@@ -514,17 +504,16 @@ def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_
                   rows: Tensor):
     """Factors of the torque Jacobian: rows ``ell (*B, n_r, 12)`` and ``a (*B, n_r, 6)``,
     columns ``C23 (*B, 12, 3nv)`` and ``Psi (*B, 6, 3nv)`` (see :func:`torque_jacobian`)."""
-    kin = kinematics(model, q, qd, qdd, base_acc)
-    f_joint = joint_forces(model, kin, link_forces(model, kin.v, kin.vd, f_ext))
-    cols = _columns(model, kin)
-    comp = _composite(model, kin, cols.nu, cols.sigma)
-    Psi = _descendant_columns(model, kin, cols, comp, f_joint)
-    a = cols.a[..., rows, :]
+    wm = world_motion(model, q, qd, qdd, base_acc)
+    rho = _variations(model, wm)
+    comp, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
+    Psi = _descendant_columns(model, wm.a, rho, comp, f_joint)
+    a = wm.a[..., rows, :]
     jl = model.dof_link[rows]
     ell = torch.cat(((a[..., None, :] @ comp.G[..., jl, :, :])[..., 0, :],
                      2 * inertia_apply(comp.m[..., jl], comp.h[..., jl, :],
                                        comp.Ibar[..., jl, :, :], a)), dim=-1)
-    return ell, a, _column_matrix(cols.rho, slice(1, 3)), Psi
+    return ell, a, _column_matrix(rho, slice(1, 3)), Psi
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,

@@ -114,22 +114,47 @@ def subtree_sum(model: Model, x: Tensor, dim: int, x_up: Tensor | None = None) -
     return from_levels(model, parts, dim)
 
 
-def ancestor_sum(model: Model, x: Tensor, dim: int) -> Tensor:
+def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> Tensor:
     """``y_k = sum_{j in P(k)} x_j``: sums of a per-link tensor over each link's strict
-    ancestors (zero at the roots); level-by-level forward pass.  Same shape as ``x``."""
+    ancestors (zero at the roots), or with ``inclusive`` over ``P^(k)``, the link and its
+    ancestors (eq. 33); level-by-level forward pass.  Same shape as ``x``."""
     parts = to_levels(model, x, dim)
-    out = [torch.zeros_like(parts[0])]
+    out = [parts[0] if inclusive else torch.zeros_like(parts[0])]
     for d in range(1, model.n_levels):
         idx = model.level_parent[d]
-        out.append((out[d - 1] + parts[d - 1]).index_select(dim, idx))
+        up = out[d - 1] if inclusive else out[d - 1] + parts[d - 1]
+        out.append(up.index_select(dim, idx) + parts[d] if inclusive else up.index_select(dim, idx))
     return from_levels(model, out, dim)
 
 
-def world_axes(model: Model, kin: Kinematics) -> Tensor:
+def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
-    world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block."""
+    world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block.
+    R (*B, L, 3, 3), p (*B, L, 3): the world link poses."""
     dl = model.dof_link
-    return A_vec(kin.R[..., dl, :, :], kin.p[..., dl, :], model.K_dof)
+    return A_vec(R[..., dl, :, :], p[..., dl, :], model.K_dof)
+
+
+def link_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """World poses by the pose chain ``A_j = A_{p(j)} A_j^{p(j)}`` (eq. 44, corrected).
+
+    q (*B, nq) -> ``R (*B', L, 3, 3)``, ``p (*B', L, 3)`` (world, ``data.oMi``) and the joint
+    poses ``R_rel``, ``p_rel`` in the parent frames; ``*B'`` is q's batch broadcast with the
+    model's.  One Python iteration per tree depth.
+    """
+    R_J, p_J = joint_transforms(model, q)
+    R_rel = mm(model.R_off, R_J)
+    p_rel = model.p_off + rot(model.R_off, p_J)
+    batch = torch.broadcast_shapes(R_rel.shape[:-3], p_rel.shape[:-2])
+    R_rel, p_rel = R_rel.expand(batch + R_rel.shape[-3:]), p_rel.expand(batch + p_rel.shape[-2:])
+    Rr, pr = to_levels(model, R_rel, -3), to_levels(model, p_rel, -2)
+    Rs, ps = [Rr[0]], [pr[0]]
+    for d in range(1, model.n_levels):
+        idx = model.level_parent[d]
+        Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
+        Rs.append(mm(Rp, Rr[d]))
+        ps.append(pp + rot(Rp, pr[d]))
+    return from_levels(model, Rs, -3), from_levels(model, ps, -2), R_rel, p_rel
 
 
 def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None
@@ -137,45 +162,79 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
     """CMTM chain ``X_j = X_{p(j)} X_j^{p(j)}`` with base ``X_0 = X(E, 0, base_acc)``.
 
     Unchecked core of :func:`forward_kinematics`.  q (*B, nq), qd, qdd (*B, nv),
-    base_acc (*B, 6) or None (zero).
+    base_acc (*B, 6) or None (zero).  The poses come from :func:`link_poses`; the twists
+    and accelerations from the local recursions of eqs. (46) and (48).
     """
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     if base_acc is not None:
         batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
     L = model.n_links
-    R_J, p_J = joint_transforms(model, q)
-    R_rel = mm(model.R_off, R_J)
-    p_rel = model.p_off + rot(model.R_off, p_J)
+    R, p, R_rel, p_rel = link_poses(model, q)
     v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
     a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
-    R_rel = R_rel.expand(batch + (L, 3, 3))
-    p_rel, v_rel, a_rel = (x.expand(batch + x.shape[-2:]) for x in (p_rel, v_rel, a_rel))
+    R, R_rel = (x.expand(batch + (L, 3, 3)) for x in (R, R_rel))
+    p, p_rel, v_rel, a_rel = (x.expand(batch + x.shape[-2:]) for x in (p, p_rel, v_rel, a_rel))
     Rr, pr, vr, ar = (to_levels(model, x, d) for x, d in
                       ((R_rel, -3), (p_rel, -2), (v_rel, -2), (a_rel, -2)))
-    Rs, ps, ws = [], [], []  # ws: (*B, n, 2, 6) stacked local (v, vd) of each level
-    for d in range(model.n_levels):
-        if d == 0:
-            R, p = Rr[0], pr[0]
-            vd = ar[0]
-            if base_acc is not None:
-                vd = vd + A_inv_vec(Rr[0], pr[0], base_acc[..., None, :])
-            w = torch.stack(torch.broadcast_tensors(vr[0], vd), dim=-2)
-        else:
-            idx = model.level_parent[d]
-            Rp, pp, wp = (x.index_select(-3, idx) for x in (Rs[-1], ps[-1][..., None], ws[-1]))
-            R = mm(Rp, Rr[d])                                           # eq. 44
-            p = pp[..., 0] + rot(Rp, pr[d])
-            # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
-            wl = A_inv_rows(Rr[d], pr[d], wp)
-            v = vr[d] + wl[..., 0, :]
-            vd = ar[d] + wl[..., 1, :] + cross_motion(wl[..., 0, :], vr[d])
-            w = torch.stack((v, vd), dim=-2)
-        Rs.append(R)
-        ps.append(p)
-        ws.append(w)
+    vd = ar[0]
+    if base_acc is not None:
+        vd = vd + A_inv_vec(Rr[0], pr[0], base_acc[..., None, :])
+    ws = [torch.stack(torch.broadcast_tensors(vr[0], vd), dim=-2)]  # (*B, n, 2, 6): (v, vd)
+    for d in range(1, model.n_levels):
+        wp = ws[-1].index_select(-3, model.level_parent[d])
+        # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
+        wl = A_inv_rows(Rr[d], pr[d], wp)
+        v = vr[d] + wl[..., 0, :]
+        vd = ar[d] + wl[..., 1, :] + cross_motion(wl[..., 0, :], vr[d])
+        ws.append(torch.stack((v, vd), dim=-2))
     w = from_levels(model, ws, -3)
-    return Kinematics(from_levels(model, Rs, -3), from_levels(model, ps, -2),
-                      w[..., 0, :], w[..., 1, :], R_rel, p_rel, v_rel, a_rel)
+    return Kinematics(R, p, w[..., 0, :], w[..., 1, :], R_rel, p_rel, v_rel, a_rel)
+
+
+class WorldMotion(NamedTuple):
+    """Link motion in the world frame (twists about the world origin), model order.
+
+    R (*B, L, 3, 3), p (*B, L, 3): world poses; a (*B, nv, 6): world axes ``A_k K_r``;
+    nu, alpha (*B, L, 6): ``A_j v_j``, ``A_j vd_j``; sigma, varsigma (*B, L, 6): the world
+    joint twist ``A_j K_j psi_j`` and its rate ``A_j K_j psidot_j``.
+    """
+
+    R: Tensor
+    p: Tensor
+    a: Tensor
+    nu: Tensor
+    sigma: Tensor
+    alpha: Tensor
+    varsigma: Tensor
+
+
+def world_motion(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None
+                 ) -> WorldMotion:
+    """The motion of :func:`kinematics` directly in the world frame.
+
+    Transformed by ``A_j``, eq. (46) becomes ``nu_j = nu_{p(j)} + sigma_j`` and eq. (48)
+    ``alpha_j = alpha_{p(j)} + varsigma_j + [nu_j .] sigma_j`` (``A [x .] A^{-1} = [(A x)
+    .]``, eq. 10, and ``[sigma .] sigma = 0``), with ``alpha`` of the base ``base_acc``:
+    both are sums over the path from the root (:func:`ancestor_sum`), and only the pose
+    chain needs transforms.  ``sigma_j = sum_r a_r psi_r`` over the joint's DoFs.
+    """
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    if base_acc is not None:
+        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
+    R, p, _, _ = link_poses(model, q)
+    R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
+    a = world_axes(model, R, p)
+    rates = a[..., None, :] * torch.stack(torch.broadcast_tensors(qd, qdd), dim=-1)[..., None]
+    rates = rates.expand(batch + rates.shape[-3:])                     # (*B, nv, 2, 6)
+    if model.nv != model.n_links:                                      # multi-DoF joints
+        rates = rates.new_zeros(batch + (model.n_links, 2, 6)).index_add(-3, model.dof_link,
+                                                                          rates)
+    sigma, varsigma = rates.unbind(-2)
+    nu = ancestor_sum(model, sigma, -2, inclusive=True)
+    alpha = ancestor_sum(model, varsigma + cross_motion(nu, sigma), -2, inclusive=True)
+    if base_acc is not None:
+        alpha = alpha + base_acc[..., None, :]
+    return WorldMotion(R, p, a, nu, sigma, alpha, varsigma)
 
 
 def forward_kinematics(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -235,5 +294,6 @@ def base_acceleration(model: Model, gravity) -> Tensor | None:
     return torch.cat((-g, torch.zeros_like(g)), dim=-1)
 
 
-__all__ = ["Kinematics", "FrameMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms", "subtree_sum", "ancestor_sum", "world_axes"]
+__all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
+           "joint_transforms", "link_poses", "world_motion", "subtree_sum", "ancestor_sum",
+           "world_axes"]

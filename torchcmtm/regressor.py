@@ -120,7 +120,7 @@ def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     kin = _kinematics(model, q, qd, qdd, gravity)
     Yw = _world_link_regressors(model, kin)                          # (*B, L, 6, 10)
-    a = world_axes(model, kin)                                 # (*B, nv, 6)
+    a = world_axes(model, kin.R, kin.p)                                 # (*B, nv, 6)
     Y = torch.einsum("...rs,...ksc->...rkc", a, Yw)                  # (*B, nv, L, 10)
     mask = model.ancestors.T[model.dof_link]                         # k in C^(link(r))
     Y = torch.where(mask[:, :, None], Y, torch.zeros((), dtype=Y.dtype, device=Y.device))

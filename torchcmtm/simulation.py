@@ -60,7 +60,7 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     dl = model.dof_link
     mh, hh = packed[..., dl, 0], packed[..., dl, 1:4]
     Ih = packed[..., dl, 4:].unflatten(-1, (3, 3))
-    a = world_axes(model, kin)
+    a = world_axes(model, kin.R, kin.p)
     F = inertia_apply(mh, hh, Ih, a)                                 # M^^w_{link(r)} a_r
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c
     zero = torch.zeros((), dtype=P.dtype, device=P.device)
