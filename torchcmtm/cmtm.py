@@ -120,16 +120,31 @@ def joint_variation_world(a: Tensor, nu: Tensor, sigma: Tensor, alpha: Tensor,
     ``varsigma = A_k a_rel``.
 
     Args: a, nu, sigma, alpha, varsigma: (*, 6).
-    Returns: (*, 3, 3, 6): ``[column (d theta, d psi, d psidot), block (1, 2, 3), 6]``.
+    Returns: (*, 3, 3, 6): ``[column (d theta, d psi, d psidot), block (1, 2, 3), 6]``; the
+    blocks other than those of :func:`joint_variation_blocks` are ``a`` (theta, 1 and psi,
+    2), ``a / 2`` (psidot, 3) and zero.
+    """
+    theta2, theta3, psi3 = joint_variation_blocks(a, nu, sigma, alpha, varsigma)
+    z = torch.zeros_like(a)
+    theta = (a, theta2, theta3)
+    psi = (z, a, psi3)
+    psidot = (z, z, 0.5 * a)
+    return torch.stack([torch.stack(col, dim=-2) for col in (theta, psi, psidot)], dim=-3)
+
+
+def joint_variation_blocks(a: Tensor, nu: Tensor, sigma: Tensor, alpha: Tensor,
+                           varsigma: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The three blocks of :func:`joint_variation_world` that are not ``a``, ``a/2`` or zero.
+
+    Returns ``(theta_2, theta_3, psi_3)`` (*, 6): blocks 2 and 3 of the ``d theta`` column
+    and block 3 of the ``d psi`` column, ``theta_2 = [nu .] a - [sigma .] a``,
+    ``theta_3 = ([alpha .] a + [nu .]^2 a - [varsigma .] a + [sigma .]^2 a) / 2
+    - [nu .][sigma .] a`` and ``psi_3 = [nu .] a - [sigma .] a / 2``.
     """
     cm = cross_motion
     s_a, n_a = cm(sigma, a), cm(nu, a)
-    z = torch.zeros_like(a)
-    theta = (a, n_a - s_a,
-             0.5 * (cm(alpha, a) + cm(nu, n_a) - cm(varsigma, a) + cm(sigma, s_a)) - cm(nu, s_a))
-    psi = (z, a, n_a - 0.5 * s_a)
-    psidot = (z, z, 0.5 * a)
-    return torch.stack([torch.stack(col, dim=-2) for col in (theta, psi, psidot)], dim=-3)
+    theta3 = 0.5 * (cm(alpha, a) + cm(nu, n_a) - cm(varsigma, a) + cm(sigma, s_a)) - cm(nu, s_a)
+    return n_a - s_a, theta3, n_a - 0.5 * s_a
 
 
 def local_variation(R: Tensor, p: Tensor, v: Tensor, Y: Tensor) -> Tensor:
@@ -153,5 +168,6 @@ __all__ = [
     "S_inv_matrix",
     "xi_cross",
     "joint_variation_world",
+    "joint_variation_blocks",
     "local_variation",
 ]

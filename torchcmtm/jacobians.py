@@ -42,7 +42,7 @@ from torch import Tensor
 
 from ._batching import default_chunk, in_chunks
 from ._checks import as_state, as_vector
-from .cmtm import joint_variation_world, local_variation
+from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext
 from .kinematics import (
     Kinematics,
@@ -54,16 +54,17 @@ from .kinematics import (
 )
 from .model import JointType, Model
 from .spatial import (
+    _INERTIA,
+    _SKEW,
     A_inv_vec,
     A_invT_vec,
     A_vec,
+    _constant,
     apply_A_T,
     cross,
     cross_motion_T,
-    force_cross,
     force_cross_vec,
     inertia_apply,
-    inertia_matrix_from_params,
     inertia_transform,
     matmul_motion_cross,
     motion_cross,
@@ -99,45 +100,91 @@ def _variations(model: Model, wm: WorldMotion) -> Tensor:
                                  wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
 
 
-def _column_matrix(rho: Tensor, blocks: slice) -> Tensor:
-    """(*B, nv, 3, 3, 6) -> (*B, 6 n_blocks, 3 nv): columns ordered [theta | psi | psidot]."""
-    x = rho[..., blocks, :]                                      # (*B, nv, 3, nb, 6)
-    x = x.movedim(-4, -1).movedim(-4, -2)                        # (*B, nb, 6, 3, nv)
+def _column_matrix(rho: Tensor) -> Tensor:
+    """(*B, nv, 3, 3, 6) -> (*B, 18, 3 nv): columns ordered [theta | psi | psidot]."""
+    x = rho.movedim(-4, -1).movedim(-4, -2)                      # (*B, 3, 6, 3, nv)
     return x.flatten(-2).flatten(-3, -2)
 
 
-class _Composite(NamedTuple):
-    """World-frame link blocks: inertia ``(m, h, Ibar)`` and 6x6 ``M``, ``G = D - M [nu .]``."""
+def _force_columns(model: Model, wm: WorldMotion) -> Tensor:
+    """The part of each DoF's variation that the force blocks ``H`` meet, (*B, nv, 9, 3).
 
-    m: Tensor
-    h: Tensor
-    Ibar: Tensor
-    M: Tensor
-    G: Tensor
+    Column c (d theta, d psi, d psidot) of DoF r holds ``[rho2_angular; rho3]`` of
+    :func:`~torchcmtm.cmtm.joint_variation_world`: ``(theta_2[3:], theta_3)``,
+    ``(a[3:], psi_3)`` and ``(0, a / 2)`` (the linear half of rho2 meets the zero half of
+    ``G``, see :func:`_link_quantities`).
+    """
+    dl, a = model.dof_link, wm.a
+    t2, t3, p3 = joint_variation_blocks(a, wm.nu[..., dl, :], wm.sigma[..., dl, :],
+                                        wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
+    cols = (torch.cat((t2[..., 3:], t3), -1), torch.cat((a[..., 3:], p3), -1),
+            torch.cat((torch.zeros_like(a[..., :3]), 0.5 * a), -1))
+    return torch.stack(cols, dim=-1)
 
 
-def _world_links(model: Model, R: Tensor, p: Tensor, nu: Tensor):
-    """World-frame inertia (origin form), momentum ``mu = M^w nu`` and ``Q = [nu .]^T M^w``.
+def _flat_columns(X: Tensor) -> Tensor:
+    """Per-DoF column blocks (*B, nv, k, 3) -> (*B, k, 3 nv), ordered [theta | psi | psidot]."""
+    return X.movedim(-3, -1).flatten(-2)
 
-    ``M`` is symmetric, so ``[nu .]^T M = (M [nu .])^T``.  R, p, nu: world poses and twists.
+
+def _force_block_map() -> Tensor:
+    """(28, 54) linear map from the packed link quantities of :func:`_link_quantities` to
+    ``H = [G_r, 2 M]`` (6 x 9), see there."""
+    H = torch.zeros(28, 6, 9, dtype=torch.float64)
+    H[:13, :, 3:] = 2 * _INERTIA.reshape(13, 6, 6)                 # 2 M from (m, h, Ibar)
+    skew_of = _SKEW.reshape(3, 3, 3)
+    H[13:16, :3, :3] = -2 * skew_of                                 # -2 [mu_lin x]
+    H[16:19, 3:, :3] = -skew_of                                     # -[mu_ang x]
+    for i in range(3):
+        for j in range(3):
+            k = 19 + 3 * i + j                                      # T_ij
+            H[k, 3 + i, j] -= 1.0
+            H[k, 3 + j, i] -= 1.0
+            if i == j:
+                H[k, 3:, :3] += 2 * torch.eye(3, dtype=torch.float64)
+    return H.reshape(28, 54)
+
+
+_BLOCK_MAPS = {"_FORCE_BLOCKS": _force_block_map()}
+
+
+def _link_quantities(model: Model, R: Tensor, p: Tensor, nu: Tensor,
+                     alpha: Tensor | None = None, f_ext: Tensor | None = None) -> Tensor:
+    """World-frame quantities of each link that its force block ``H`` is linear in.
+
+    ``H_j = [G_r, 2 M]`` (6 x 9) stands for ``[G^w_j, 2 M^w_j]`` with ``G^w = D^w - M^w
+    [nu .]`` (eq. 62) and ``D^w`` of eq. (15) as corrected: writing ``M^w = [[m E, -[h x]],
+    [[h x], Ibar]]`` (origin form) and ``nu = [v; w]``, ``G^w = -[mu .] - [nu .]^T M^w - M^w
+    [nu .]`` has a zero left half, and its right half is ``G_r = [-2 [mu_lin x];
+    -[mu_ang x] - T - T^T + 2 tr(T) E]`` with ``mu = M^w nu`` and ``T = v h^T + Ibar [w x]``
+    (``tr T = h . v``).  So ``H`` is a fixed linear map (:func:`_force_block_map`) of
+    ``(m, h, Ibar, mu, T)``, and sums of ``H`` over links are that map of summed quantities.
+
+    R, p, nu (*B, L, ...): world poses and twists.  Returns (*B, L, 28): ``m, h, Ibar
+    (row-major), mu, T (row-major)``; with the world accelerations ``alpha`` 6 more
+    columns, the link wrench of eq. (13) in the world frame, ``M^w alpha - [nu .]^T mu -
+    A^{-T} f_ext``.
     """
     m, h, Ibar = inertia_transform(R, p, *model.inertia_params())
     m = m.expand(R.shape[:-2])
     mu = inertia_apply(m, h, Ibar, nu)
-    Q = matmul_motion_cross(inertia_matrix_from_params(m, h, Ibar), nu).mT
-    return m, h, Ibar, mu, Q
+    T = nu[..., :3, None] * h[..., None, :] + cross(Ibar, nu[..., None, 3:])
+    parts = [m[..., None], h, Ibar.flatten(-2), mu, T.flatten(-2)]
+    if alpha is not None:
+        f = inertia_apply(m, h, Ibar, alpha) - cross_motion_T(nu, mu)
+        parts.append(f if f_ext is None else f - A_invT_vec(R, p, f_ext))
+    return torch.cat(parts, dim=-1)
 
 
-def _link_blocks(model: Model, wm: WorldMotion) -> _Composite:
-    """``M^w_j`` and ``G^w_j = D^w_j - M^w_j [nu_j .]`` of each single link (eqs. 15, 62)."""
-    m, h, Ibar, mu, Q = _world_links(model, wm.R, wm.p, wm.nu)
-    return _Composite(m, h, Ibar, inertia_matrix_from_params(m, h, Ibar),
-                      -force_cross(mu) - Q - Q.mT)
+def _force_blocks(x: Tensor) -> Tensor:
+    """``H = [G_r, 2 M]`` (*, 6, 9) from quantities (*, 28+) of :func:`_link_quantities`."""
+    x = x[..., :28]
+    return (x @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)).unflatten(-1, (6, 9))
 
 
 def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | None = None,
-               f_ext: Tensor | None = None) -> tuple[_Composite, Tensor | None]:
-    """Composite blocks ``M^_j``, ``G^_j`` of eqs. (97)-(98) and the joint wrenches, world frame.
+               f_ext: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """Composite blocks ``H^_j = [G^_r, 2 M^_j]`` of eqs. (97)-(98) and joint wrenches, world.
 
     In the world frame the recursion is a subtree sum: ``M^^w_j = sum_{k in C^(j)} M^w_k``
     and ``D^^w_j = -[mu^_j .] - sum_{k in C^(j)} [nu_k .]^T M^w_k - sum_{k in C(j)} M^^w_k
@@ -145,24 +192,15 @@ def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | N
     world joint twists ``sigma_k = nu_k - nu_{p(k)}``.  Expanding ``M^^w_k`` and telescoping
     the ``sigma`` along each path gives ``sum_{k in C(j)} M^^w_k [sigma_k .] = sum_{i in
     C^(j)} M^w_i [nu_i .] - M^^w_j [nu_j .]``, so ``G^^w_j = D^^w_j - M^^w_j [nu_j .] =
-    sum_{i in C^(j)} G^w_i``: the composite G is the subtree sum of the single-link G of
-    :func:`_link_blocks`.
+    sum_{i in C^(j)} G^w_i``: the composite blocks are the map of :func:`_force_blocks`
+    applied to the subtree sums of the link quantities, one level-by-level pass.
 
-    With the world accelerations ``alpha`` the same pass sums the link wrenches of eq. (13),
-    ``M^w alpha - [nu .]^T mu - A^{-T} f_ext``, into the joint wrenches of eq. (38) in the
-    world frame, ``A_j^{-T} f_j^{p(j)}`` (*B, L, 6); otherwise the second result is None.
+    With the world accelerations ``alpha`` the same pass sums the link wrenches into the
+    joint wrenches of eq. (38) in the world frame, ``A_j^{-T} f_j^{p(j)}`` (*B, L, 6);
+    otherwise the second result is None.  Returns H (*B, L, 6, 9).
     """
-    m, h, Ibar, mu, Q = _world_links(model, R, p, nu)
-    parts = [m[..., None], h, Ibar.flatten(-2), mu, Q.flatten(-2)]
-    if alpha is not None:
-        f = inertia_apply(m, h, Ibar, alpha) - cross_motion_T(nu, mu)
-        parts.append(f if f_ext is None else f - A_invT_vec(R, p, f_ext))
-    sizes = [x.shape[-1] for x in parts]
-    m, h, Ibar, mu, Q, *f = subtree_sum(model, torch.cat(parts, dim=-1), -2).split(sizes, -1)
-    m, Ibar, Q = m[..., 0], Ibar.unflatten(-1, (3, 3)), Q.unflatten(-1, (6, 6))
-    comp = _Composite(m, h, Ibar, inertia_matrix_from_params(m, h, Ibar),
-                      -force_cross(mu) - Q - Q.mT)
-    return comp, (f[0] if f else None)
+    x = subtree_sum(model, _link_quantities(model, R, p, nu, alpha, f_ext), -2)
+    return _force_blocks(x), (None if alpha is None else x[..., 28:])
 
 
 def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
@@ -171,27 +209,26 @@ def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Ten
     Returns three (*B, L, 6, 6) tensors; ``A_j^T M^w A_j`` is the paper's local ``M^_j``.
     """
     nu = A_vec(kin.R, kin.p, kin.v)
-    c, _ = _composite(model, kin.R, kin.p, nu)
-    return c.M, c.G + matmul_motion_cross(c.M, nu), c.G
+    H, _ = _composite(model, kin.R, kin.p, nu)
+    M = 0.5 * H[..., 3:]
+    G = torch.cat((torch.zeros_like(H[..., :3]), H[..., :3]), dim=-1)
+    return M, G + matmul_motion_cross(M, nu), G
 
 
-def _descendant_columns(model: Model, a: Tensor, rho: Tensor, comp: _Composite,
-                        f_world: Tensor) -> Tensor:
-    """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, 6, 3 nv).
+def _descendant_columns(model: Model, a: Tensor, C: Tensor, H: Tensor, f_world: Tensor
+                        ) -> Tensor:
+    """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, nv, 6, 3).
 
     The second case of eq. (78) with eq. (74) corrected, in the world frame:
-    ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a`` (the last term for d theta only), with
-    the world axes ``a`` (*B, nv, 6), the variations ``rho`` of :func:`_variations` and the
-    world joint wrenches ``f_world`` (*B, L, 6).
+    ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a = H^_k C - [f^w_k .] a`` (the last term for
+    d theta only), with the world axes ``a`` (*B, nv, 6), the columns ``C`` of
+    :func:`_force_columns`, the composite blocks ``H`` (*B, L, 6, 9) and the world joint
+    wrenches ``f_world`` (*B, L, 6).
     """
     dl = model.dof_link
-    G = comp.G[..., dl, :, :]
-    m, h, Ibar = comp.m[..., dl], comp.h[..., dl, :], comp.Ibar[..., dl, :, :]
-    psi_theta = (rot(G, rho[..., 0, 1, :]) + 2 * inertia_apply(m, h, Ibar, rho[..., 0, 2, :])
-                 - force_cross_vec(f_world[..., dl, :], a))
-    psi_psi = rot(G, a) + 2 * inertia_apply(m, h, Ibar, rho[..., 1, 2, :])
-    psi_psidot = inertia_apply(m, h, Ibar, a)
-    return torch.cat([x.mT for x in (psi_theta, psi_psi, psi_psidot)], dim=-1)
+    Psi = H[..., dl, :, :] @ C
+    fa = force_cross_vec(f_world[..., dl, :], a)[..., None]
+    return torch.cat((Psi[..., :1] - fa, Psi[..., 1:]), dim=-1)
 
 
 def _split(x: Tensor) -> Jacobian:
@@ -436,7 +473,7 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    C = _column_matrix(_variations(model, wm), slice(None)).unsqueeze(-3)  # (*B,1,18,3nv)
+    C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
     R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
     dx = local_variation(R, p, A_inv_vec(R, p, wm.nu[..., sel, :]), C)
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
@@ -449,11 +486,11 @@ def _to_local_wrench(wm: WorldMotion, sel: Tensor, W: Tensor) -> Tensor:
     return apply_A_T(wm.R[..., sel, :, :], wm.p[..., sel, :], W)
 
 
-def _pair_blocks(model: Model, sel: Tensor, comp: _Composite, C23: Tensor) -> Tensor:
-    """``G_j rho2 + 2 M_j rho3`` for links ``sel`` on their ancestor pairs, world frame."""
-    left = torch.cat((comp.G[..., sel, :, :], 2 * comp.M[..., sel, :, :]), dim=-1)
+def _pair_blocks(model: Model, sel: Tensor, H: Tensor, C: Tensor) -> Tensor:
+    """``H_j C = G_j rho2 + 2 M_j rho3`` for links ``sel`` on their ancestor pairs, world
+    frame; H (*B, L, 6, 9), C (*B, 9, 3nv) -> (*B, n, 6, 3nv)."""
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
-    return _masked(mask, left @ C23.unsqueeze(-3))                # (*B, n, 6, 3nv)
+    return _masked(mask, H[..., sel, :, :] @ C.unsqueeze(-3))
 
 
 def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -469,8 +506,8 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    blocks = _pair_blocks(model, sel, _link_blocks(model, wm),
-                          _column_matrix(_variations(model, wm), slice(1, 3)))
+    H = _force_blocks(_link_quantities(model, wm.R, wm.p, wm.nu))
+    blocks = _pair_blocks(model, sel, H, _flat_columns(_force_columns(model, wm)))
     jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
@@ -490,11 +527,11 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
     sel = _link_selection(model, links)
-    rho = _variations(model, wm)
-    comp, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
-    blocks = _pair_blocks(model, sel, comp, _column_matrix(rho, slice(1, 3)))
+    C = _force_columns(model, wm)
+    H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
+    blocks = _pair_blocks(model, sel, H, _flat_columns(C))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
-    Psi = _descendant_columns(model, wm.a, rho, comp, f_joint).unsqueeze(-3)
+    Psi = _flat_columns(_descendant_columns(model, wm.a, C, H, f_joint)).unsqueeze(-3)
     blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
     jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
@@ -502,18 +539,15 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
 def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_ext,
                   rows: Tensor):
-    """Factors of the torque Jacobian: rows ``ell (*B, n_r, 12)`` and ``a (*B, n_r, 6)``,
-    columns ``C23 (*B, 12, 3nv)`` and ``Psi (*B, 6, 3nv)`` (see :func:`torque_jacobian`)."""
+    """Factors of the torque Jacobian: rows ``ell (*B, n_r, 9)`` and ``a (*B, n_r, 6)``,
+    column blocks ``C (*B, nv, 9, 3)`` and ``Psi (*B, nv, 6, 3)`` (see :func:`torque_jacobian`)."""
     wm = world_motion(model, q, qd, qdd, base_acc)
-    rho = _variations(model, wm)
-    comp, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
-    Psi = _descendant_columns(model, wm.a, rho, comp, f_joint)
+    C = _force_columns(model, wm)
+    H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
+    Psi = _descendant_columns(model, wm.a, C, H, f_joint)
     a = wm.a[..., rows, :]
-    jl = model.dof_link[rows]
-    ell = torch.cat(((a[..., None, :] @ comp.G[..., jl, :, :])[..., 0, :],
-                     2 * inertia_apply(comp.m[..., jl], comp.h[..., jl, :],
-                                       comp.Ibar[..., jl, :, :], a)), dim=-1)
-    return ell, a, _column_matrix(rho, slice(1, 3)), Psi
+    ell = (a[..., None, :] @ H[..., model.dof_link[rows], :, :])[..., 0, :]
+    return ell, a, C, Psi
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
@@ -566,8 +600,9 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
                          device=model.device)
 
     def run(model, q, qd, qdd, base_acc, f_ext):
-        ell, a, C23, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext, r)
-        out = torch.where(model.anc_dof[r].repeat(1, 3), ell @ C23, a @ Psi)
+        ell, a, C, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext, r)
+        out = torch.where(model.anc_dof[r].repeat(1, 3), ell @ _flat_columns(C),
+                          a @ _flat_columns(Psi))
         if not model.is_chain:
             out = _masked(model.pair_dof[r].repeat(1, 3), out)
         jac = _split(out)
@@ -605,17 +640,16 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     dl = model.dof_link
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
-        ell, a, C23, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext,
-                                         torch.arange(model.nv, device=model.device))
+        ell, a, C, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext,
+                                       torch.arange(model.nv, device=model.device))
         shape = torch.broadcast_shapes(ell.shape[:-2], grad.shape[:-1])
         w = grad.expand(shape + grad.shape[-1:])[..., None]
-        zeros = ell.new_zeros(shape + (model.n_links, 18))
+        zeros = ell.new_zeros(shape + (model.n_links, 15))
         per_link = zeros.index_add(-2, dl, torch.cat((w * ell, w * a), dim=-1).expand(
-            shape + (model.nv, 18)))
-        lam = subtree_sum(model, per_link[..., :12], -2)[..., dl, :]       # (*B, nv, 12)
-        gam = ancestor_sum(model, per_link[..., 12:], -2)[..., dl, :]      # (*B, nv, 6)
-        out = ((lam.repeat(*(1,) * (lam.dim() - 2), 3, 1) * C23.mT).sum(-1)
-               + (gam.repeat(*(1,) * (gam.dim() - 2), 3, 1) * Psi.mT).sum(-1))
+            shape + (model.nv, 15)))
+        lam = subtree_sum(model, per_link[..., :9], -2)[..., dl, :]        # (*B, nv, 9)
+        gam = ancestor_sum(model, per_link[..., 9:], -2)[..., dl, :]       # (*B, nv, 6)
+        out = (lam[..., None, :] @ C + gam[..., None, :] @ Psi)[..., 0, :].mT.flatten(-2)
         vjp = _split(out)
         if coords == "q":
             vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))

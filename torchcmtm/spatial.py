@@ -69,14 +69,16 @@ _STRUCTURE = {"_SKEW": _SKEW, "_MOTION": _MOTION, "_FORCE": _FORCE, "_INERTIA": 
 _CONSTANTS: dict = {}
 
 
-def _constant(name: str, like: Tensor) -> Tensor:
-    """A structure tensor of this module in the dtype and device of ``like`` (cached; under
-    ``torch.compile`` a constant of the graph, so that tracing does not break here)."""
+def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
+    """A structure tensor of ``table`` (default: this module's) in the dtype and device of
+    ``like`` (cached; under ``torch.compile`` a constant of the graph, so that tracing does
+    not break here).  Names must be unique across tables."""
+    table = _STRUCTURE if table is None else table
     if torch.compiler.is_compiling():
-        return _STRUCTURE[name].to(dtype=like.dtype, device=like.device)
+        return table[name].to(dtype=like.dtype, device=like.device)
     key = (name, like.dtype, like.device)
     if key not in _CONSTANTS:
-        _CONSTANTS[key] = _STRUCTURE[name].to(dtype=like.dtype, device=like.device)
+        _CONSTANTS[key] = table[name].to(dtype=like.dtype, device=like.device)
     return _CONSTANTS[key]
 
 
