@@ -384,6 +384,26 @@ def test_batch_shapes_equal_looping(family, coords, batch):
             close(a.reshape((n,) + a.shape[len(batch):])[k], b, 1e-15)
 
 
+def test_torque_jacobian_under_autograd_equals_direct_output_and_differentiates():
+    """Without autograd the tangent Jacobian is written chunk by chunk into one output; with
+    inputs that require grad it is built functionally: same values, and its gradient is the
+    central difference of the sum of its entries along a random direction."""
+    _, _, model = rb.tree("floating_branched", seed=87)
+    q, qd, qdd = rb.random_state(model, 88, batch=(5,))
+    direct = torque_jacobian(model, q, qd, qdd, gravity=GRAVITY, chunk_size=2)
+    qg = q.clone().requires_grad_()
+    tracked = torque_jacobian(model, qg, qd, qdd, gravity=GRAVITY, chunk_size=2)
+    for a, b in zip(direct, tracked):
+        assert b.requires_grad and torch.allclose(a, b, rtol=0, atol=1e-13 * a.abs().max())
+    (grad,) = torch.autograd.grad(sum(x.sum() for x in tracked), qg)
+    d = torch.randn(q.shape, dtype=F64, generator=torch.Generator().manual_seed(89))
+    eps = 1e-6
+    total = [sum(x.sum() for x in torque_jacobian(model, q + s * eps * d, qd, qdd,
+                                                  gravity=GRAVITY)) for s in (1, -1)]
+    fd = (total[0] - total[1]) / (2 * eps)
+    assert torch.allclose((grad * d).sum(), fd, rtol=1e-6)
+
+
 def test_float32_agrees_with_float64():
     """float32 torque Jacobian within 1e-4 relative (to max(1, norm)) of float64."""
     model = rb.torch_model("solo12")

@@ -35,27 +35,43 @@ def default_chunk(model) -> int | None:
 
 
 def in_chunks(fn: Callable, model, inputs: dict[str, Tensor | None], dims: dict[str, int],
-              batch: torch.Size, chunk: int | None):
+              batch: torch.Size, chunk: int | None, out_shape: tuple[int, ...] | None = None):
     """``fn(model, **inputs)`` evaluated over chunks of the flattened batch ``batch``.
 
     ``dims`` gives the number of trailing (non-batch) dimensions of each input.  ``fn``
     returns a tuple (or NamedTuple) of tensors with leading batch dims; the chunks are
-    concatenated and reshaped back to ``batch``.
+    concatenated and reshaped back to ``batch``.  With ``out_shape``, ``fn`` instead fills
+    ``out``, its (chunk, *out_shape) slice of one preallocated output, and the result is
+    that output (*batch, *out_shape): no concatenation, and each chunk writes its part
+    once.  Outputs written through ``out=`` arguments have no autograd history, so callers
+    use it only when no gradient is needed.
     """
     n = math.prod(batch)
     if chunk is None or n <= chunk:
-        return fn(model, **inputs)
+        if out_shape is None:
+            return fn(model, **inputs)
+        out = torch.empty(batch + out_shape, dtype=model.dtype, device=model.device)
+        fn(model, **inputs, out=out)
+        return out
     flat = {k: None if x is None else x.expand(batch + x.shape[x.dim() - dims[k]:])
             .reshape((n,) + x.shape[x.dim() - dims[k]:]) for k, x in inputs.items()}
     params = model.parameters()
     batched = {k: v.expand(batch + v.shape[v.dim() - _PARAM_DIMS[k]:])
                .reshape((n,) + v.shape[v.dim() - _PARAM_DIMS[k]:])
                for k, v in params.items() if v.dim() > _PARAM_DIMS[k]}
+    out = None if out_shape is None else torch.empty((n,) + out_shape, dtype=model.dtype,
+                                                     device=model.device)
     outs = []
     for s in range(0, n, chunk):
         sl = slice(s, min(s + chunk, n))
         m = model.replace(**{k: v[sl] for k, v in batched.items()}) if batched else model
-        outs.append(fn(m, **{k: None if x is None else x[sl] for k, x in flat.items()}))
+        args = {k: None if x is None else x[sl] for k, x in flat.items()}
+        if out is None:
+            outs.append(fn(m, **args))
+        else:
+            fn(m, **args, out=out[sl])
+    if out is not None:
+        return out.reshape(batch + out_shape)
     parts = [torch.cat(xs, dim=0) for xs in zip(*outs)]
     parts = [x.reshape(batch + x.shape[1:]) for x in parts]
     return type(outs[0])(*parts) if hasattr(outs[0], "_fields") else tuple(parts)

@@ -140,10 +140,14 @@ def joint_variation_blocks(a: Tensor, nu: Tensor, sigma: Tensor, alpha: Tensor,
     and block 3 of the ``d psi`` column, ``theta_2 = [nu .] a - [sigma .] a``,
     ``theta_3 = ([alpha .] a + [nu .]^2 a - [varsigma .] a + [sigma .]^2 a) / 2
     - [nu .][sigma .] a`` and ``psi_3 = [nu .] a - [sigma .] a / 2``.
+
+    The products with ``a`` on the right are one matrix product, ``[x .] a = -[a .] x`` for
+    ``x = nu, sigma, alpha - varsigma``; then ``theta_3 = [(alpha - varsigma) .] a / 2 +
+    [nu .] ([nu .] a / 2 - [sigma .] a) + [sigma .] [sigma .] a / 2``.
     """
-    cm = cross_motion
-    s_a, n_a = cm(sigma, a), cm(nu, a)
-    theta3 = 0.5 * (cm(alpha, a) + cm(nu, n_a) - cm(varsigma, a) + cm(sigma, s_a)) - cm(nu, s_a)
+    x = torch.stack(torch.broadcast_tensors(nu, sigma, alpha - varsigma), dim=-1)
+    n_a, s_a, d_a = (-(motion_cross(a) @ x)).unbind(-1)
+    theta3 = 0.5 * d_a + cross_motion(nu, 0.5 * n_a - s_a) + 0.5 * cross_motion(sigma, s_a)
     return n_a - s_a, theta3, n_a - 0.5 * s_a
 
 

@@ -18,18 +18,22 @@ depends on joint k only and a row part that depends on link j only:
   (:func:`~torchcmtm.cmtm.local_variation`).
 
 ``H_j = [O, D_j, M_j]`` (eq. 62) and ``H^_j = [O, D^_j, M^_j]`` (eqs. 96-99) then reduce
-each pair block to a 12-term inner product: with world-frame ``M^w = A^{-T} M A^{-1}`` and
+each pair block to a 9-term inner product: with world-frame ``M^w = A^{-T} M A^{-1}`` and
 ``G^w = D^w - M^w [(A v) .]``,
 
     L_(j,k) = A_j^T (G^w_j rho2_k + 2 M^w_j rho3_k)              (eq. 64)
     N_(j,k) = A_j^T (G^^w_j rho2_k + 2 M^^w_j rho3_k),  k in P^(j)  (eq. 78, first case)
     N_(j,k) = A_j^T Psi_k,                              k in C(j)   (eq. 78, second case)
 
-with ``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)``.  The torque block is
-``K_j^T N_(j,k)`` (eq. 39).  All pairs are assembled at once with the ancestor tables of
-the model; a row (one joint against all joints) costs O(N).  The composite blocks
-``M^^w, D^^w`` come from the level-by-level backward recursion of eqs. (97)-(98) in the
-world frame, where it is a plain sum over the subtree.
+with ``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)``; the left (linear) half of
+``G^w`` is zero (:func:`_link_quantities`), so only the angular half of ``rho2`` enters.
+The torque block is ``K_j^T N_(j,k)`` (eq. 39).  All pairs are assembled at once with the
+ancestor tables of the model; a row (one joint against all joints) costs O(N).
+
+Everything runs in the world frame (:func:`~torchcmtm.kinematics.world_motion`): twists
+and accelerations are sums along the path from the root, the composite blocks
+``M^^w, G^^w`` of the level-by-level backward recursion of eqs. (97)-(98) are plain sums
+over the subtree, and so are the joint wrenches of eq. (38).
 """
 
 from __future__ import annotations
@@ -551,11 +555,12 @@ def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
-                     chunk_size: int | None):
+                     chunk_size: int | None, out_shape: tuple[int, ...] | None = None):
     """``run(model, **vectors, base_acc, f_ext)`` over chunks of the batch (``_batching``).
 
     ``vectors`` are (*B, n) inputs; gravity becomes the base acceleration; ``chunk_size``
-    -1 picks :func:`~torchcmtm._batching.default_chunk`.
+    -1 picks :func:`~torchcmtm._batching.default_chunk`; ``out_shape`` as
+    :func:`~torchcmtm._batching.in_chunks`.
     """
     g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
     if g is not None:
@@ -564,7 +569,8 @@ def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravi
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
     chunk = default_chunk(model) if chunk_size == -1 else chunk_size
     return in_chunks(run, model, dict(vectors, base_acc=g, f_ext=f_ext),
-                     dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk)
+                     dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk,
+                     out_shape)
 
 
 def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -599,19 +605,32 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
 
-    def run(model, q, qd, qdd, base_acc, f_ext):
+    anc = model.anc_dof[r].repeat(1, 3)
+    desc = None if model.is_chain else model.desc_dof[r].repeat(1, 3).to(model.dtype)
+
+    def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         ell, a, C, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext, r)
-        out = torch.where(model.anc_dof[r].repeat(1, 3), ell @ _flat_columns(C),
-                          a @ _flat_columns(Psi))
-        if not model.is_chain:
-            out = _masked(model.pair_dof[r].repeat(1, 3), out)
-        jac = _split(out)
+        anc_part = torch.matmul(ell, _flat_columns(C), out=out)
+        desc_part = a @ _flat_columns(Psi)
+        if desc is not None:                                  # zero on unrelated pairs
+            desc_part = desc_part.mul_(desc)
+        jac = _split(torch.where(anc, anc_part, desc_part, out=out))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
 
-    return _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
-                            chunk_size)
+    # tangent Jacobians without autograd are written chunk by chunk into one output
+    direct = (coords == "tangent" and not torch.compiler.is_compiling()
+              and not _needs_grad(model, q, qd, qdd, gravity, f_ext))
+    out = _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
+                           chunk_size, (r.numel(), 3 * model.nv) if direct else None)
+    return _split(out) if direct else out
+
+
+def _needs_grad(model: Model, *inputs) -> bool:
+    """Whether autograd would record a result computed from ``inputs`` and the model."""
+    tensors = [x for x in inputs if isinstance(x, Tensor)] + list(model.parameters().values())
+    return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
 
 
 def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, grad: Tensor,
