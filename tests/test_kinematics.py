@@ -355,18 +355,21 @@ def test_subtree_and_ancestor_sums_match_the_ancestor_table(name):
     L = model.n_links
     g = torch.Generator().manual_seed(5)
     x = torch.randn(3, L, 7, dtype=torch.float64, generator=g)
-    up = torch.randn(3, L, 7, dtype=torch.float64, generator=g)
     anc = model.ancestors.to(torch.float64)               # anc[j, k]: k in P^(j)
     strict = anc - torch.eye(L, dtype=torch.float64)
     want = torch.einsum("kj,bkf->bjf", anc, x)            # sum over the subtree of j
-    want_up = want + torch.einsum("kj,bkf->bjf", strict, up)  # x_up of strict descendants
     want_anc = torch.einsum("jk,bkf->bjf", strict, x)     # sum over strict ancestors
+    want_path = torch.einsum("jk,bkf->bjf", anc, x)       # ... and the link itself
     assert torch.allclose(subtree_sum(model, x, -2), want, rtol=0, atol=1e-14)
-    assert torch.allclose(subtree_sum(model, x, -2, up), want_up, rtol=0, atol=1e-14)
     assert torch.allclose(ancestor_sum(model, x, -2), want_anc, rtol=0, atol=1e-14)
-    # links along another dimension
-    xt, upt = x.movedim(1, -1), up.movedim(1, -1)
-    assert torch.allclose(subtree_sum(model, xt, -1, upt), want_up.movedim(1, -1), rtol=0,
+    assert torch.allclose(ancestor_sum(model, x, -2, inclusive=True), want_path, rtol=0,
                           atol=1e-14)
+    # links along another dimension; the input is not modified
+    xt = x.movedim(1, -1)
+    copy = xt.clone()
+    assert torch.allclose(subtree_sum(model, xt, -1), want.movedim(1, -1), rtol=0, atol=1e-14)
+    assert torch.allclose(ancestor_sum(model, xt, -1), want_anc.movedim(1, -1), rtol=0,
+                          atol=1e-14)
+    assert torch.equal(xt, copy)
     assert torch.allclose(ancestor_sum(model, xt, -1), want_anc.movedim(1, -1), rtol=0,
                           atol=1e-14)

@@ -99,18 +99,15 @@ def from_levels(model: Model, parts: list[Tensor], dim: int) -> Tensor:
     return x
 
 
-def subtree_sum(model: Model, x: Tensor, dim: int, x_up: Tensor | None = None) -> Tensor:
-    """``y_j = x_j + sum_{k in C(j)} (y_k + x_up_k)``: sums of a per-link tensor over subtrees.
+def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
+    """``y_j = x_j + sum_{k in C(j)} y_k``: sums of a per-link tensor over subtrees.
 
-    ``x`` (and ``x_up``, a term each link adds only to its ancestors) have the links along
-    ``dim``; level-by-level backward accumulation, one Python iteration per tree depth (as
-    eq. 38).  Returns a tensor of the shape of ``x``.
+    ``x`` has the links along ``dim``; level-by-level backward accumulation, one Python
+    iteration per tree depth (as eq. 38).  Returns a tensor of the shape of ``x``.
     """
     parts = to_levels(model, x, dim)
-    ups = None if x_up is None else to_levels(model, x_up, dim)
     for d in range(model.n_levels - 1, 0, -1):
-        send = parts[d] if ups is None else parts[d] + ups[d]
-        parts[d - 1] = parts[d - 1].index_add(dim, model.level_parent[d], send)
+        parts[d - 1] = parts[d - 1].index_add(dim, model.level_parent[d], parts[d])
     return from_levels(model, parts, dim)
 
 
