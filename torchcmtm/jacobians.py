@@ -541,17 +541,12 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
-def _torque_terms(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_ext,
-                  rows: Tensor):
-    """Factors of the torque Jacobian: rows ``ell (*B, n_r, 9)`` and ``a (*B, n_r, 6)``,
-    column blocks ``C (*B, nv, 9, 3)`` and ``Psi (*B, nv, 6, 3)`` (see :func:`torque_jacobian`)."""
+def _torque_factors(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_ext):
+    """World axes ``a (*B, nv, 6)``, column blocks ``C (*B, nv, 9, 3)``, composite blocks
+    ``H (*B, L, 6, 9)`` and world joint wrenches ``f (*B, L, 6)`` of one state."""
     wm = world_motion(model, q, qd, qdd, base_acc)
-    C = _force_columns(model, wm)
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
-    Psi = _descendant_columns(model, wm.a, C, H, f_joint)
-    a = wm.a[..., rows, :]
-    ell = (a[..., None, :] @ H[..., model.dof_link[rows], :, :])[..., 0, :]
-    return ell, a, C, Psi
+    return wm.a, _force_columns(model, wm), H, f_joint
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
@@ -609,7 +604,10 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     desc = None if model.is_chain else model.desc_dof[r].repeat(1, 3).to(model.dtype)
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
-        ell, a, C, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext, r)
+        a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        Psi = _descendant_columns(model, a, C, H, f_joint)
+        a = a[..., r, :]
+        ell = (a[..., None, :] @ H[..., model.dof_link[r], :, :])[..., 0, :]  # (*B, n_r, 9)
         anc_part = torch.matmul(ell, _flat_columns(C), out=out)
         desc_part = a @ _flat_columns(Psi)
         if desc is not None:                                  # zero on unrelated pairs
@@ -640,10 +638,14 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
 
     Equals ``grad[..., None, :] @ torque_jacobian(...)`` for each block (and so the
     ``torch.func.vjp`` of inverse dynamics w.r.t. the joint variations).  The pair factors
-    of :func:`torque_jacobian` collapse under the row weights: a column c of link k
-    receives ``Lambda_k . C_c + Gamma_k . Psi_c`` with ``Lambda_k = sum_{link(r) in C^(k)}
-    grad_r ell_r`` (a subtree sum) and ``Gamma_k = sum_{link(r) in P(k)} grad_r a_r`` (a
-    sum over the strict ancestors), both one level-by-level pass.
+    of :func:`torque_jacobian` collapse under the row weights: with the weighted axes of
+    each link ``b_j = sum_{link(r) = j} grad_r a_r``, a column c of link k receives
+    ``Lambda_k . C_c + Gamma_k . Psi_c`` with ``Lambda_k = sum_{j in C^(k)} H_j^T b_j`` (a
+    subtree sum) and ``Gamma_k = sum_{j in P(k)} b_j`` (a sum over the strict ancestors),
+    both one level-by-level pass.  As ``Psi_c = H_k C_c - [f_k .] a_c`` (theta column
+    only for the last term) and ``[f .]^T = -[f .]``, that is ``(Lambda_k + H_k^T
+    Gamma_k) . C_c + ([f_k .] Gamma_k) . a_c``: per link, then one 9-term product per
+    column.
 
     Args:
         grad: (*B, nv) weights of the torque rows.  Other arguments as
@@ -659,16 +661,18 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     dl = model.dof_link
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
-        ell, a, C, Psi = _torque_terms(model, q, qd, qdd, base_acc, f_ext,
-                                       torch.arange(model.nv, device=model.device))
-        shape = torch.broadcast_shapes(ell.shape[:-2], grad.shape[:-1])
-        w = grad.expand(shape + grad.shape[-1:])[..., None]
-        zeros = ell.new_zeros(shape + (model.n_links, 15))
-        per_link = zeros.index_add(-2, dl, torch.cat((w * ell, w * a), dim=-1).expand(
-            shape + (model.nv, 15)))
-        lam = subtree_sum(model, per_link[..., :9], -2)[..., dl, :]        # (*B, nv, 9)
-        gam = ancestor_sum(model, per_link[..., 9:], -2)[..., dl, :]       # (*B, nv, 6)
-        out = (lam[..., None, :] @ C + gam[..., None, :] @ Psi)[..., 0, :].mT.flatten(-2)
+        a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        shape = torch.broadcast_shapes(a.shape[:-2], grad.shape[:-1])
+        wa = (grad[..., None] * a).expand(shape + (model.nv, 6))
+        b = wa if model.nv == model.n_links else \
+            wa.new_zeros(shape + (model.n_links, 6)).index_add(-2, dl, wa)
+        lam = subtree_sum(model, (b[..., None, :] @ H)[..., 0, :], -2)           # (*B, L, 9)
+        gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
+        u = (lam + (gam[..., None, :] @ H)[..., 0, :])[..., dl, :]               # (*B, nv, 9)
+        z = force_cross_vec(f_joint, gam)[..., dl, :]                            # (*B, nv, 6)
+        out = (u[..., None, :] @ C)[..., 0, :]                                   # (*B, nv, 3)
+        out = torch.cat((out[..., :1] + (z * a).sum(-1, keepdim=True), out[..., 1:]), dim=-1)
+        out = out.mT.flatten(-2)
         vjp = _split(out)
         if coords == "q":
             vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))
