@@ -72,16 +72,25 @@ def per_sample(rows: list[dict], robot: str, batch: int, method: str) -> float |
     return None
 
 
+def fastest(rows: list[dict], robot: str, batch: int) -> float | None:
+    """The faster torch.func variant's time per sample in ``rows`` (None if neither ran)."""
+    times = [per_sample(rows, robot, batch, m) for m in ("jacrev", "jacfwd")]
+    times = [x for x in times if x is not None]
+    return min(times) if times else None
+
+
 def throughput(data: dict, compiled: dict | None) -> str:
     rows = data["rows"]
     crow = compiled["rows"] if compiled else []
     out = [f"Source: `bench/results/throughput.json` ({source(data['meta'])})"
            + (f"; compiled: `bench/results/throughput_compile.json` "
-              f"({source(compiled['meta'])}), same-run Pinocchio in brackets" if compiled
+              f"({source(compiled['meta'])}), same-run Pinocchio in brackets and same-run "
+              "torch.func in the last column" if compiled
               else "") + ".", "",
            "| robot (nv) | batch | torchcmtm eager | torch.compile | jacrev (vmap) | "
            "jacfwd (vmap) | Pinocchio loop | eager / Pinocchio | compiled / Pinocchio | "
-           "faster torch.func / eager |", "|---|---|---|---|---|---|---|---|---|---|"]
+           "faster torch.func / eager | faster torch.func / compiled |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     nv = {r["robot"]: r["nv"] for r in rows}
     for robot, batches in README_ROBOTS:
         for b in batches:
@@ -91,12 +100,14 @@ def throughput(data: dict, compiled: dict | None) -> str:
             pin_c = per_sample(crow, robot, b, "pinocchio")
             rev = per_sample(rows, robot, b, "jacrev")
             fwd = per_sample(rows, robot, b, "jacfwd")
-            func = min(x for x in (rev, fwd) if x is not None) if (rev or fwd) else None
+            func = fastest(rows, robot, b)
+            func_c = fastest(crow, robot, b)
             cells = [f"{robot} ({nv[robot]})", str(b), fmt(eager),
                      f"{fmt(comp)} [{fmt(pin_c)}]" if comp else "", fmt(rev), fmt(fwd),
                      fmt(pin), fmt(eager / pin) if eager and pin else "",
                      fmt(comp / pin_c) if comp and pin_c else "",
-                     fmt(func / eager) if func and eager else ""]
+                     fmt(func / eager) if func and eager else "",
+                     fmt(func_c / comp) if func_c and comp else ""]
             out.append("| " + " | ".join(cells) + " |")
     out += ["", "| robot | inverse dynamics, batch 4096 (us/sample) | pin.rnea loop | ratio |",
             "|---|---|---|---|"]

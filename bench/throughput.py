@@ -6,9 +6,10 @@ ones) this times, per sample, at several batch sizes and dtypes:
 * ``analytical``: ``torchcmtm.torque_jacobian(model, q, qd, qdd)`` (tangent coordinates, all
   three blocks ``dtau/dq``, ``dtau/dqd``, ``dtau/dqdd``), eager;
 * ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
-  chunks of ``--compile-chunk`` samples (default 256) in a Python loop on CPUs (whole batch
+  chunks of ``--compile-chunk`` samples (default 512) in a Python loop on CPUs (whole batch
   on GPUs): the library's own CPU chunking is a Python loop that dynamo would unroll, and
-  one compiled call over 4096 samples runs out of cache (panda: 33 vs 14 us per sample);
+  calls on a few hundred samples stay in cache (on the 2-core VM 512 samples per call beat
+  256 and 1024 on panda and solo12);
   only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
   the compile time is recorded;
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
@@ -26,7 +27,7 @@ set size is reset (``/proc/self/clear_refs``) and the result is ``VmHWM`` after 
 
     python bench/throughput.py                  # default (~10 min on 2 CPU cores)
     python bench/throughput.py --quick          # < 2 min
-    python bench/throughput.py --compile --robots talos_reduced --batches 4096 --dtypes float64
+    python bench/throughput.py --compile --batches 64 4096 --dtypes float64 --no-memory
     python bench/throughput.py --device cuda    # on a GPU machine
     python bench/throughput.py --profile talos_reduced   # torch.profiler top ops, batch 1, 4096
 
@@ -164,7 +165,7 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict):
                                                                chunk_size=None)),
             dynamic=False))
         n = q.shape[0]
-        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 256))
+        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 512))
         if n % chunk:
             raise ValueError(f"--compile-chunk {chunk} must divide the batch {n}")
         return lambda: [fn(q[i:i + chunk], qd[i:i + chunk], qdd[i:i + chunk])
@@ -421,6 +422,8 @@ def summary(rows: list[dict]) -> list[dict]:
         s["compiled/pinocchio(f64)"] = ok["compiled"] / pin_us if "compiled" in ok and pin_us \
             else None
         s["func_best/analytical"] = min(func) / a if func and a else None
+        s["func_best/compiled"] = min(func) / ok["compiled"] if func and "compiled" in ok \
+            else None
         if ok.get("id_torchcmtm") and ok.get("id_pinocchio"):
             s["id_torchcmtm/id_pinocchio"] = ok["id_torchcmtm"] / ok["id_pinocchio"]
         out.append(s)
@@ -472,7 +475,7 @@ def main() -> None:
                     "memory probe (< 2 min)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--compile-batches", type=int, nargs="+", default=[4096])
-    ap.add_argument("--compile-chunk", type=int, default=256,
+    ap.add_argument("--compile-chunk", type=int, default=512,
                     help="samples per compiled call on CPUs (a divisor of the batches)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
@@ -540,7 +543,7 @@ def main() -> None:
     print()
     print_table(summ, ["robot", "dtype", "batch", "analytical_us", "compiled_us", "jacfwd_us",
                        "jacrev_us", "pinocchio_us", "analytical/pinocchio(f64)",
-                       "compiled/pinocchio(f64)", "func_best/analytical"],
+                       "compiled/pinocchio(f64)", "func_best/analytical", "func_best/compiled"],
                 title=f"torque Jacobian, us per sample (median), {threads} threads, {device}")
     print()
     print_table(summ, ["robot", "dtype", "batch", "id_torchcmtm_us", "id_pinocchio_us",

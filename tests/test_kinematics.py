@@ -373,3 +373,21 @@ def test_subtree_and_ancestor_sums_match_the_ancestor_table(name):
     assert torch.equal(xt, copy)
     assert torch.allclose(ancestor_sum(model, xt, -1), want_anc.movedim(1, -1), rtol=0,
                           atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["serial_spherical", "branched_mixed", "floating_branched"])
+def test_world_motion_equals_the_local_kinematics_seen_from_the_world(name):
+    """world_motion's path sums equal A_j applied to the local recursion's twists (eqs. 46,
+    48), with a base acceleration, on trees with spherical and free joints."""
+    from torchcmtm.kinematics import base_acceleration, kinematics, world_motion
+    from torchcmtm.spatial import A_vec
+
+    model = rb.tree(name)[0]
+    q, qd, qdd = rb.random_state(model, 6, batch=(4,))
+    g = base_acceleration(model, (0.4, -0.3, -9.81))
+    kin, wm = kinematics(model, q, qd, qdd, g), world_motion(model, q, qd, qdd, g)
+    close(wm.R, kin.R, 1e-15)
+    close(wm.p, kin.p, 1e-15)
+    for got, local in ((wm.nu, kin.v), (wm.alpha, kin.vd), (wm.sigma, kin.v_rel),
+                       (wm.varsigma, kin.a_rel)):
+        close(got, A_vec(kin.R, kin.p, local), 1e-13)

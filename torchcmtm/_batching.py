@@ -1,8 +1,9 @@
 """Evaluation of batched functions in chunks of the flattened batch (CPU cache friendliness).
 
-Large batches are split so that the per-link 6x6 intermediates of one chunk stay a few MB:
-on CPUs this keeps them in cache and avoids page-faulting fresh memory for every op, which
-is faster than one pass over the whole batch; peak memory then scales with the output.
+Large batches are split so that the per-link 6x6 intermediates of one chunk stay about 2 MB
+per thread: on CPUs this keeps them in cache and avoids page-faulting fresh memory for every
+op, which is faster than one pass over the whole batch, while each op still has enough
+samples to amortise its dispatch; peak memory then scales with the output.
 """
 
 from __future__ import annotations
@@ -15,11 +16,11 @@ from torch import Tensor
 
 from .model import _PARAM_DIMS
 
-# per-chunk budget of elements in one (chunk, L, 6, 6) intermediate tensor, and a floor on the
-# chunk so that the Python work per tree level stays amortised for deep trees
-_CHUNK_ELEMENTS = 2**16
+# per-thread budget of elements in one (chunk, L, 6, 6) intermediate tensor (at batch 4096 and
+# 2 threads, 2**16 made the torque Jacobian 20-40 % slower on panda, ur5 and solo12), and a
+# floor on the chunk so that the Python work per tree level stays amortised for deep trees
+_CHUNK_ELEMENTS = 2**18
 _MIN_CHUNK = 128
-
 
 
 def default_chunk(model) -> int | None:

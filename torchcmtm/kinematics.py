@@ -118,9 +118,9 @@ def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> 
     parts = to_levels(model, x, dim)
     out = [parts[0] if inclusive else torch.zeros_like(parts[0])]
     for d in range(1, model.n_levels):
-        idx = model.level_parent[d]
         up = out[d - 1] if inclusive else out[d - 1] + parts[d - 1]
-        out.append(up.index_select(dim, idx) + parts[d] if inclusive else up.index_select(dim, idx))
+        y = up.index_select(dim, model.level_parent[d])
+        out.append(y + parts[d] if inclusive else y)
     return from_levels(model, out, dim)
 
 
