@@ -404,6 +404,16 @@ def test_torque_jacobian_under_autograd_equals_direct_output_and_differentiates(
     assert torch.allclose((grad * d).sum(), fd, rtol=1e-6)
 
 
+def test_torque_jacobian_under_vmap_equals_the_batched_call():
+    """torch.func.vmap over single states (no out= path there) equals the batched call."""
+    _, _, model = rb.tree("floating_branched", seed=90)
+    q, qd, qdd = rb.random_state(model, 91, batch=(3,))
+    want = torque_jacobian(model, q, qd, qdd)
+    got = torch.func.vmap(lambda *x: tuple(torque_jacobian(model, *x)))(q, qd, qdd)
+    for a, b in zip(got, want):
+        assert torch.allclose(a, b, rtol=0, atol=1e-13 * b.abs().max())
+
+
 def test_float32_agrees_with_float64():
     """float32 torque Jacobian within 1e-4 relative (to max(1, norm)) of float64."""
     model = rb.torch_model("solo12")

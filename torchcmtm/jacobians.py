@@ -617,8 +617,10 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
 
-    # tangent Jacobians without autograd are written chunk by chunk into one output
+    # tangent Jacobians without autograd or torch.func transforms (out= arguments support
+    # neither) are written chunk by chunk into one output
     direct = (coords == "tangent" and not torch.compiler.is_compiling()
+              and torch._C._functorch.peek_interpreter_stack() is None
               and not _needs_grad(model, q, qd, qdd, gravity, f_ext))
     out = _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
                            chunk_size, (r.numel(), 3 * model.nv) if direct else None)
