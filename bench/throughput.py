@@ -6,10 +6,10 @@ ones) this times, per sample, at several batch sizes and dtypes:
 * ``analytical``: ``torchcmtm.torque_jacobian(model, q, qd, qdd)`` (tangent coordinates, all
   three blocks ``dtau/dq``, ``dtau/dqd``, ``dtau/dqdd``), eager;
 * ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
-  chunks of ``--compile-chunk`` samples (default 512) in a Python loop on CPUs (whole batch
+  chunks of ``--compile-chunk`` samples (default 256) in a Python loop on CPUs (whole batch
   on GPUs): the library's own CPU chunking is a Python loop that dynamo would unroll, and
-  calls on a few hundred samples stay in cache (on the 2-core VM 512 samples per call beat
-  256 and 1024 on panda and solo12);
+  calls on a few hundred samples stay in cache (on the 2-core VM, talos_reduced: 48 us per
+  sample at 256, 78 at 512; panda and solo12 vary less);
   only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
   the compile time is recorded;
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
@@ -165,7 +165,7 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict):
                                                                chunk_size=None)),
             dynamic=False))
         n = q.shape[0]
-        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 512))
+        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 256))
         if n % chunk:
             raise ValueError(f"--compile-chunk {chunk} must divide the batch {n}")
         return lambda: [fn(q[i:i + chunk], qd[i:i + chunk], qdd[i:i + chunk])
@@ -475,7 +475,7 @@ def main() -> None:
                     "memory probe (< 2 min)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--compile-batches", type=int, nargs="+", default=[4096])
-    ap.add_argument("--compile-chunk", type=int, default=512,
+    ap.add_argument("--compile-chunk", type=int, default=256,
                     help="samples per compiled call on CPUs (a divisor of the batches)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
