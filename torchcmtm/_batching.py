@@ -17,7 +17,7 @@ from torch import Tensor
 from .model import _PARAM_DIMS
 
 # per-thread budget of elements in one (chunk, L, 6, 6) intermediate tensor (at batch 4096 and
-# 2 threads, 2**16 made the torque Jacobian 20-40 % slower on panda, ur5 and solo12), and a
+# 2 threads, 2**16 made the torque Jacobian 15-35 % slower on panda, ur5 and solo12), and a
 # floor on the chunk so that the Python work per tree level stays amortised for deep trees
 _CHUNK_ELEMENTS = 2**18
 _MIN_CHUNK = 128
