@@ -414,6 +414,22 @@ def test_torque_jacobian_under_vmap_equals_the_batched_call():
         assert torch.allclose(a, b, rtol=0, atol=1e-13 * b.abs().max())
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_torque_jacobian_on_cuda_equals_cpu():
+    """The direct (preallocated-output) path and the torque VJP on a GPU equal the CPU."""
+    _, _, model = rb.tree("floating_branched", seed=92)
+    q, qd, qdd = rb.random_state(model, 93, batch=(5,))
+    g = torch.randn(5, model.nv, dtype=F64, generator=torch.Generator().manual_seed(94))
+    cuda = model.to(device="cuda")
+    for got, want in ((torque_jacobian(cuda, q.cuda(), qd.cuda(), qdd.cuda()),
+                       torque_jacobian(model, q, qd, qdd)),
+                      (torque_vjp(cuda, q.cuda(), qd.cuda(), qdd.cuda(), g.cuda()),
+                       torque_vjp(model, q, qd, qdd, g))):
+        for a, b in zip(got, want):
+            assert a.device.type == "cuda"
+            assert torch.allclose(a.cpu(), b, rtol=0, atol=1e-12 * b.abs().max())
+
+
 def test_float32_agrees_with_float64():
     """float32 torque Jacobian within 1e-4 relative (to max(1, norm)) of float64."""
     model = rb.torch_model("solo12")
