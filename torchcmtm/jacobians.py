@@ -304,17 +304,26 @@ def _block_diag(blocks: list[Tensor]) -> Tensor:
     return out.unflatten(-1, (m, m))
 
 
-class _JetGroup(NamedTuple):
-    """The jet map of the joints of one type, blockwise: ``idx (n, k)`` their DoF indices,
-    ``J, W1, W2, W3 (*B, n, k, k)`` the blocks and ``qdot, qddot (*B, n, k)``."""
+def _blkdiag2(A: Tensor, B: Tensor) -> Tensor:
+    """``blkdiag(A, B)`` of two batches of 3x3 blocks (*, 3, 3) -> (*, 6, 6)."""
+    A, B = torch.broadcast_tensors(A, B)
+    O = torch.zeros_like(A)
+    return torch.cat((torch.cat((A, O), -1), torch.cat((O, B), -1)), -2)
 
-    idx: Tensor
-    J: Tensor
-    W1: Tensor
-    W2: Tensor
-    W3: Tensor
-    qdot: Tensor
-    qddot: Tensor
+
+def _with_columns(X: Tensor, idx: Tensor, new: Tensor) -> Tensor:
+    """``X`` with its last-dimension entries ``idx`` replaced by ``new`` (*, len(idx)), the
+    leading dimensions broadcast; out of place."""
+    shape = torch.broadcast_shapes(X.shape[:-1], new.shape[:-1])
+    return X.expand(shape + X.shape[-1:]).index_copy(-1, idx, new.expand(shape + new.shape[-1:]))
+
+
+class _JetGroup(CoordinateJet):
+    """The jet map of the joints of one type, blockwise: the fields of :class:`CoordinateJet`
+    with ``dofs (n, k)`` their DoF indices, ``J, W1, W2, W3 (*B, n, k, k)`` the blocks and
+    ``qdot, qddot (*B, n, k)``."""
+
+    __slots__ = ()
 
 
 def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> CoordinateJet | None:
@@ -330,7 +339,7 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     if not groups:
         return None
     dense = (_block_diag([getattr(g, f) for g in groups]) for f in ("J", "W1", "W2", "W3"))
-    return CoordinateJet(torch.cat([g.idx.flatten() for g in groups]), *dense,
+    return CoordinateJet(torch.cat([g.dofs.flatten() for g in groups]), *dense,
                          torch.cat([g.qdot.flatten(-2) for g in groups], -1),
                          torch.cat([g.qddot.flatten(-2) for g in groups], -1))
 
@@ -358,11 +367,8 @@ def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGr
         else:
             Rt = so3_exp(r).mT
             W, Wd = skew(w), skew(wd)
-            O = torch.zeros_like(Jr)
-            Jq = torch.cat((torch.cat((Rt, O), -1), torch.cat((O, Jr), -1)), -2)
-            Jqd = torch.cat((torch.cat((-W @ Rt, O), -1), torch.cat((O, Jrd), -1)), -2)
-            Jqdd = torch.cat((torch.cat((-Wd @ Rt + W @ W @ Rt, O), -1),
-                              torch.cat((O, Jrdd), -1)), -2)
+            Jq, Jqd = _blkdiag2(Rt, Jr), _blkdiag2(-W @ Rt, Jrd)
+            Jqdd = _blkdiag2(-Wd @ Rt + W @ W @ Rt, Jrdd)
             Vs, Vsd = motion_cross(psi), motion_cross(psid)
             pd = (Rt.mT @ psi[..., :3, None])[..., 0]
             pdd = (Rt.mT @ ((W @ psi[..., :3, None])[..., 0] + psid[..., :3])[..., None])[..., 0]
@@ -387,14 +393,11 @@ def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> 
         r = q[..., idx][..., -3:]
         J = so3_right_jacobian(r)                                     # (*B, n, 3, 3)
         if t == JointType.FREE:
-            O = torch.zeros_like(J)
-            J = torch.cat((torch.cat((so3_exp(r).mT, O), -1), torch.cat((O, J), -1)), -2)
+            J = _blkdiag2(so3_exp(r).mT, J)
         J = J.reshape(J.shape[:-3] + (1,) * n_rows + J.shape[-3:])
         flat = idx.flatten()
         cols = X.index_select(-1, flat).unflatten(-1, idx.shape)[..., None, :]  # (.., n, 1, k)
-        new = (cols @ J)[..., 0, :].flatten(-2)
-        shape = torch.broadcast_shapes(X.shape[:-1], new.shape[:-1])
-        X = X.expand(shape + X.shape[-1:]).index_copy(-1, flat, new.expand(shape + (flat.numel(),)))
+        X = _with_columns(X, flat, (cols @ J)[..., 0, :].flatten(-2))
     return X
 
 
@@ -411,12 +414,7 @@ def _to_q_coords(jac: Jacobian, jet: CoordinateJet | None) -> Jacobian:
     dq = mm(Tt, jet.J) + mm(Tp, jet.W1) + mm(Tpd, jet.W2)
     dqd = mm(Tp, jet.J) + mm(Tpd, jet.W3)
     dqdd = mm(Tpd, jet.J)
-    out = []
-    for full, new in zip(jac, (dq, dqd, dqdd)):
-        shape = torch.broadcast_shapes(full.shape[:-1], new.shape[:-1])
-        out.append(full.expand(shape + full.shape[-1:]).index_copy(
-            -1, idx, new.expand(shape + new.shape[-1:])))
-    return Jacobian(*out)
+    return Jacobian(*(_with_columns(full, idx, new) for full, new in zip(jac, (dq, dqd, dqdd))))
 
 
 def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
@@ -446,8 +444,7 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
             vld = rot(Rt, qddi[..., :3]) - cross(w, vl)
             w, wd = torch.cat((vl, w), -1), torch.cat((vld, wd), -1)
         flat = idx.flatten()
-        qd = qd.index_copy(-1, flat, w.flatten(-2))
-        qdd = qdd.index_copy(-1, flat, wd.flatten(-2))
+        qd, qdd = _with_columns(qd, flat, w.flatten(-2)), _with_columns(qdd, flat, wd.flatten(-2))
     return qd, qdd
 
 
@@ -689,16 +686,12 @@ def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
     joint (its blocks; the dense block-diagonal form is never built)."""
     out = list(vjp)
     for grp in groups:
-        idx = grp.idx.flatten()
-        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.idx.shape)[..., None, :]
+        idx = grp.dofs.flatten()
+        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.dofs.shape)[..., None, :]
                        for x in vjp)                                    # (*B, n, 1, k)
         new = ((vt @ grp.J + vp @ grp.W1 + vpd @ grp.W2),
                (vp @ grp.J + vpd @ grp.W3), vpd @ grp.J)
-        for i, x in enumerate(new):
-            x = x[..., 0, :].flatten(-2)
-            shape = torch.broadcast_shapes(out[i].shape[:-1], x.shape[:-1])
-            out[i] = out[i].expand(shape + out[i].shape[-1:]).index_copy(
-                -1, idx, x.expand(shape + x.shape[-1:]))
+        out = [_with_columns(full, idx, x[..., 0, :].flatten(-2)) for full, x in zip(out, new)]
     return Jacobian(*out)
 
 

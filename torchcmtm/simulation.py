@@ -41,6 +41,7 @@ from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
     _theta_columns_to_q,
+    _with_columns,
     coordinate_jet,
     torque_jacobian,
     velocity_from_qdot,
@@ -152,16 +153,9 @@ def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
             # d tau / d qddot = M J (J block-diagonal), so its inverse is J^{-1} M^{-1}
             rows = torch.linalg.solve(jet.J, Tinv.index_select(-2, jet.dofs))
             Tinv = Tinv.index_copy(-2, jet.dofs, rows)
-            out = _with_coordinate_rates(psidot, jet.dofs, jet.qddot)
+            out = _with_columns(psidot, jet.dofs, jet.qddot)
     der = ForwardDynamicsDerivatives(out, -Tinv @ jac.dq, -Tinv @ jac.dqd, Tinv)
     return der, qd, psidot
-
-
-def _with_coordinate_rates(x: Tensor, dofs: Tensor, rates: Tensor) -> Tensor:
-    """``x`` (*B, nv) with the multi-DoF joints' entries ``dofs`` replaced by ``rates``."""
-    batch = torch.broadcast_shapes(x.shape[:-1], rates.shape[:-1])
-    return x.expand(batch + x.shape[-1:]).index_copy(-1, dofs,
-                                                     rates.expand(batch + rates.shape[-1:]))
 
 
 def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
@@ -206,7 +200,7 @@ def _layer_output(model: Model, coords: str, q: Tensor, qd: Tensor, tau: Tensor,
     psi = velocity_from_qdot(model, q, qd, torch.zeros_like(qd))[0]
     psidot = forward_dynamics(model, q, psi, tau, gravity, f_ext)
     jet = coordinate_jet(model, q, psi, psidot)
-    return psidot if jet is None else _with_coordinate_rates(psidot, jet.dofs, jet.qddot)
+    return psidot if jet is None else _with_columns(psidot, jet.dofs, jet.qddot)
 
 
 class ForwardDynamicsFunction(torch.autograd.Function):
@@ -356,7 +350,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
             Jl = so3_right_jacobian(-vt[..., 3:])
             pos = qt[..., :3] + (R @ Jl @ vt[..., :3, None])[..., 0]
             new = torch.cat((pos, rot), dim=-1)
-        out = out.index_copy(-1, dofs.flatten(), new.flatten(-2))
+        out = _with_columns(out, dofs.flatten(), new.flatten(-2))
     return out
 
 
