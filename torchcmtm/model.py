@@ -230,8 +230,7 @@ class Model:
         dl = self.dof_link
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
-        self.pair_dof = self.anc_dof | self.desc_dof                 # related DoF pairs
-        self.is_chain = bool(self.pair_dof.all())                   # serial chain
+        self.is_chain = bool((self.anc_dof | self.desc_dof).all())  # every DoF pair related
         # joint-type groups for vectorised joint transforms
         self.type_links: dict[JointType, Tensor] = {}
         self.type_dofs: dict[JointType, Tensor] = {}
