@@ -219,19 +219,17 @@ def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Ten
     return M, G + matmul_motion_cross(M, nu), G
 
 
-def _descendant_columns(model: Model, a: Tensor, C: Tensor, H: Tensor, f_world: Tensor
-                        ) -> Tensor:
+def _descendant_columns(a: Tensor, C: Tensor, H: Tensor, f_world: Tensor) -> Tensor:
     """``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)`` per DoF, (*B, nv, 6, 3).
 
     The second case of eq. (78) with eq. (74) corrected, in the world frame:
     ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a = H^_k C - [f^w_k .] a`` (the last term for
     d theta only), with the world axes ``a`` (*B, nv, 6), the columns ``C`` of
-    :func:`_force_columns`, the composite blocks ``H`` (*B, L, 6, 9) and the world joint
-    wrenches ``f_world`` (*B, L, 6).
+    :func:`_force_columns`, and per DoF the composite block ``H`` (*B, nv, 6, 9) and world
+    joint wrench ``f_world`` (*B, nv, 6) of its link.
     """
-    dl = model.dof_link
-    Psi = H[..., dl, :, :] @ C
-    fa = force_cross_vec(f_world[..., dl, :], a)[..., None]
+    Psi = H @ C
+    fa = force_cross_vec(f_world, a)[..., None]
     return torch.cat((Psi[..., :1] - fa, Psi[..., 1:]), dim=-1)
 
 
@@ -532,7 +530,9 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
     blocks = _pair_blocks(model, sel, H, _flat_columns(C))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
-    Psi = _flat_columns(_descendant_columns(model, wm.a, C, H, f_joint)).unsqueeze(-3)
+    dl = model.dof_link
+    Psi = _flat_columns(_descendant_columns(wm.a, C, H[..., dl, :, :], f_joint[..., dl, :]))
+    Psi = Psi.unsqueeze(-3)
     blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
     jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
@@ -602,9 +602,11 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
-        Psi = _descendant_columns(model, a, C, H, f_joint)
+        dl = model.dof_link
+        H = H[..., dl, :, :]                                   # per DoF, (*B, nv, 6, 9)
+        Psi = _descendant_columns(a, C, H, f_joint[..., dl, :])
+        ell = (a[..., None, :] @ H)[..., r, 0, :]                          # (*B, n_r, 9)
         a = a[..., r, :]
-        ell = (a[..., None, :] @ H[..., model.dof_link[r], :, :])[..., 0, :]  # (*B, n_r, 9)
         anc_part = torch.matmul(ell, _flat_columns(C), out=out)
         desc_part = a @ _flat_columns(Psi)
         if desc is not None:                                  # zero on unrelated pairs
