@@ -289,7 +289,14 @@ def A_invT_vec(R: Tensor, p: Tensor, f: Tensor) -> Tensor:
 
 
 def force_cross_vec(f: Tensor, u: Tensor) -> Tensor:
-    """``[f .] u`` for a wrench f and a twist u (*, 6) without the 6x6 matrix (eq. 16)."""
+    """``[f .] u`` for a wrench f and a twist u (*, 6) (eq. 16).
+
+    Eager: the operator of :func:`force_cross` times u (on CPUs two batched products are
+    about twice as fast as three cross products of 3-vector views); under ``torch.compile``:
+    cross products of the halves, elementwise work that inductor fuses.
+    """
+    if not torch.compiler.is_compiling():
+        return (force_cross(f) @ u[..., None])[..., 0]
     fl = f[..., :3]
     return torch.cat((cross(fl, u[..., 3:]), cross(fl, u[..., :3]) + cross(f[..., 3:], u[..., 3:])),
                      dim=-1)
@@ -496,14 +503,23 @@ def cross(a: Tensor, b: Tensor) -> Tensor:
 
 
 def cross_motion(a: Tensor, b: Tensor) -> Tensor:
-    """``[a .] b`` for twists a, b (*, 6) without forming the 6x6 matrix (eq. 8)."""
+    """``[a .] b`` for twists a, b (*, 6) (eq. 8).
+
+    Eager: :func:`motion_cross` of a times b (as :func:`force_cross_vec`); under
+    ``torch.compile``: cross products of the halves, without the 6x6 matrix.
+    """
+    if not torch.compiler.is_compiling():
+        return (motion_cross(a) @ b[..., None])[..., 0]
     wa = a[..., 3:]
     lin = cross(wa, b[..., :3]) + cross(a[..., :3], b[..., 3:])
     return torch.cat((lin, cross(wa, b[..., 3:])), dim=-1)
 
 
 def cross_motion_T(v: Tensor, f: Tensor) -> Tensor:
-    """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16)."""
+    """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16); eager:
+    :func:`force_cross_vec`."""
+    if not torch.compiler.is_compiling():
+        return force_cross_vec(f, v)
     w = v[..., 3:]
     lin = -cross(w, f[..., :3])
     ang = -cross(v[..., :3], f[..., :3]) - cross(w, f[..., 3:])
