@@ -72,6 +72,15 @@ def per_sample(rows: list[dict], robot: str, batch: int, method: str) -> float |
     return None
 
 
+def compiled_best(rows: list[dict], robot: str, batch: int) -> tuple[float, int] | None:
+    """The fastest compiled row (per-sample us, chunk size) of ``rows``, or None."""
+    best = [(r["per_sample_us"], r["chunk"]) for r in rows
+            if (r["robot"], r["batch"], r["method"], r["dtype"]) == (robot, batch, "compiled",
+                                                                      "float64")
+            and r["status"] == "ok"]
+    return min(best) if best else None
+
+
 def fastest(rows: list[dict], robot: str, batch: int) -> float | None:
     """The faster torch.func variant's time per sample in ``rows`` (None if neither ran)."""
     times = [per_sample(rows, robot, batch, m) for m in ("jacrev", "jacfwd")]
@@ -84,8 +93,9 @@ def throughput(data: dict, compiled: dict | None) -> str:
     crow = compiled["rows"] if compiled else []
     out = [f"Source: `bench/results/throughput.json` ({source(data['meta'])})"
            + (f"; compiled: `bench/results/throughput_compile.json` "
-              f"({source(compiled['meta'])}), same-run Pinocchio in brackets and same-run "
-              "torch.func in the last column" if compiled
+              f"({source(compiled['meta'])}), the fastest chunk size in parentheses, "
+              "same-run Pinocchio in brackets and same-run torch.func in the last column"
+              if compiled
               else "") + ".", "",
            "| robot (nv) | batch | torchcmtm eager | torch.compile | jacrev (vmap) | "
            "jacfwd (vmap) | Pinocchio loop | eager / Pinocchio | compiled / Pinocchio | "
@@ -96,14 +106,15 @@ def throughput(data: dict, compiled: dict | None) -> str:
         for b in batches:
             eager = per_sample(rows, robot, b, "analytical")
             pin = per_sample(rows, robot, b, "pinocchio")
-            comp = per_sample(crow, robot, b, "compiled")
+            best = compiled_best(crow, robot, b)
+            comp, chunk = best if best else (None, None)
             pin_c = per_sample(crow, robot, b, "pinocchio")
             rev = per_sample(rows, robot, b, "jacrev")
             fwd = per_sample(rows, robot, b, "jacfwd")
             func = fastest(rows, robot, b)
             func_c = fastest(crow, robot, b)
             cells = [f"{robot} ({nv[robot]})", str(b), fmt(eager),
-                     f"{fmt(comp)} [{fmt(pin_c)}]" if comp else "", fmt(rev), fmt(fwd),
+                     f"{fmt(comp)} ({chunk}) [{fmt(pin_c)}]" if comp else "", fmt(rev), fmt(fwd),
                      fmt(pin), fmt(eager / pin) if eager and pin else "",
                      fmt(comp / pin_c) if comp and pin_c else "",
                      fmt(func / eager) if func and eager else "",

@@ -6,10 +6,12 @@ ones) this times, per sample, at several batch sizes and dtypes:
 * ``analytical``: ``torchcmtm.torque_jacobian(model, q, qd, qdd)`` (tangent coordinates, all
   three blocks ``dtau/dq``, ``dtau/dqd``, ``dtau/dqdd``), eager;
 * ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
-  chunks of ``--compile-chunk`` samples (default 256) in a Python loop on CPUs (whole batch
-  on GPUs): the library's own CPU chunking is a Python loop that dynamo would unroll, and
-  calls on a few hundred samples stay in cache (on the 2-core VM, talos_reduced: 48 us per
-  sample at 256, 78 at 512; panda and solo12 vary less);
+  chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library's own CPU
+  chunking is a Python loop that dynamo would unroll.  Each chunk size of
+  ``--compile-chunk`` (default 256 and 1024) is compiled and timed, one row each, and the
+  summary takes the fastest per robot: on the 2-core VM the chains (panda, ur5) are fastest
+  at 1024, the trees (solo12, talos_reduced) at 256 (talos_reduced: 48 us per sample at
+  256, 78 at 512);
   only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
   the compile time is recorded;
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
@@ -153,8 +155,10 @@ def adam_status() -> str | None:
     return None
 
 
-def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict):
-    """A zero-argument callable running one method on the whole batch."""
+def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
+                  chunk: int = 256):
+    """A zero-argument callable running one method on the whole batch (``compiled``: in
+    calls on ``chunk`` samples on CPUs)."""
     if method == "analytical":
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
@@ -165,7 +169,7 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict):
                                                                chunk_size=None)),
             dynamic=False))
         n = q.shape[0]
-        chunk = n if q.device.type != "cpu" else min(n, compiled_cache.get("chunk", 256))
+        chunk = n if q.device.type != "cpu" else min(n, chunk)
         if n % chunk:
             raise ValueError(f"--compile-chunk {chunk} must divide the batch {n}")
         return lambda: [fn(q[i:i + chunk], qd[i:i + chunk], qdd[i:i + chunk])
@@ -232,7 +236,7 @@ def time_point(fn, batch: int, budget_s: float, device) -> dict:
 def run_timings(args, device) -> list[dict]:
     rows = []
     adam = adam_status()
-    compiled_cache: dict = {"chunk": args.compile_chunk}
+    compiled_cache: dict = {}
     for robot in args.robots:
         base, pm = load_robot(robot)
         for dname in args.dtypes:
@@ -241,18 +245,21 @@ def run_timings(args, device) -> list[dict]:
             func_ps: dict[str, float] = {}         # torch.func us per sample, latest batch
             for B in args.batches:
                 q, qd, qdd = random_state(model, (B,), seed=B)
-                methods = ["analytical", "id_torchcmtm"]
+                methods = [("analytical", None), ("id_torchcmtm", None)]
                 if args.compile and B in args.compile_batches:
-                    methods.append("compiled")
-                methods += ["jacfwd", "jacrev"]
+                    chunks = args.compile_chunk if device.type == "cpu" else [B]
+                    methods += [("compiled", c) for c in dict.fromkeys(min(c, B) for c in chunks)]
+                methods += [("jacfwd", None), ("jacrev", None)]
                 if dname == "float64":
-                    methods += ["pinocchio", "id_pinocchio"]
-                methods.append("adam")
-                for method in methods:
+                    methods += [("pinocchio", None), ("id_pinocchio", None)]
+                methods.append(("adam", None))
+                for method, chunk in methods:
                     row = {"robot": robot, "nv": model.nv, "dtype": dname, "batch": B,
                            "method": method, "device": str(device),
                            "quantity": "inverse_dynamics" if method.startswith("id_")
                            else "torque_jacobian"}
+                    if chunk is not None:
+                        row["chunk"] = chunk
                     status = "ok"
                     if method == "adam":
                         status = adam or "not implemented"
@@ -268,7 +275,8 @@ def run_timings(args, device) -> list[dict]:
                                       f"--func-limit {args.func_limit:.0f} s")
                     if status == "ok":
                         try:
-                            fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache)
+                            fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache,
+                                               chunk or B)
                             row.update(time_point(fn, B, args.budget, device))
                             if method == "compiled":
                                 row["compile_s"] = row["first_call_s"]
@@ -278,11 +286,12 @@ def run_timings(args, device) -> list[dict]:
                     if status == "ok" and method in ("jacfwd", "jacrev"):
                         func_ps[method] = row["per_sample_us"]    # latest batch's cost
                     rows.append(row)
+                    label = method if chunk is None else f"{method}/{chunk}"
                     if status == "ok":
-                        print(f"{robot:14s} {dname:8s} B={B:5d} {method:13s} "
+                        print(f"{robot:14s} {dname:8s} B={B:5d} {label:13s} "
                               f"{row['per_sample_us']:12.2f} us/sample", flush=True)
                     else:
-                        print(f"{robot:14s} {dname:8s} B={B:5d} {method:13s} {status}",
+                        print(f"{robot:14s} {dname:8s} B={B:5d} {label:13s} {status}",
                               flush=True)
     return rows
 
@@ -407,13 +416,19 @@ def summary(rows: list[dict]) -> list[dict]:
     keys = sorted({(r["robot"], r["dtype"], r["batch"]) for r in rows},
                   key=lambda k: (ROBOTS.index(k[0]) if k[0] in ROBOTS else 99, k[1], k[2]))
     for robot, dname, B in keys:
-        ok = {r["method"]: r["per_sample_us"] for r in rows
-              if (r["robot"], r["dtype"], r["batch"]) == (robot, dname, B) and r["status"] == "ok"}
+        here = [r for r in rows if (r["robot"], r["dtype"], r["batch"]) == (robot, dname, B)
+                and r["status"] == "ok"]
+        ok: dict[str, float] = {}
+        for r in here:                     # compiled: the fastest of its chunk sizes
+            ok[r["method"]] = min(ok.get(r["method"], math.inf), r["per_sample_us"])
         pin_us = ok.get("pinocchio") or next(
             (r["per_sample_us"] for r in rows if r["robot"] == robot and r["batch"] == B
              and r["method"] == "pinocchio" and r["status"] == "ok"), None)
         func = [ok[m] for m in ("jacfwd", "jacrev") if m in ok]
         s = {"robot": robot, "dtype": dname, "batch": B}
+        if "compiled" in ok:
+            s["compiled_chunk"] = next(r["chunk"] for r in here if r["method"] == "compiled"
+                                       and r["per_sample_us"] == ok["compiled"])
         for m in ("analytical", "compiled", "jacfwd", "jacrev", "pinocchio", "id_torchcmtm",
                   "id_pinocchio"):
             s[f"{m}_us"] = ok.get(m)
@@ -475,8 +490,9 @@ def main() -> None:
                     "memory probe (< 2 min)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--compile-batches", type=int, nargs="+", default=[4096])
-    ap.add_argument("--compile-chunk", type=int, default=256,
-                    help="samples per compiled call on CPUs (a divisor of the batches)")
+    ap.add_argument("--compile-chunk", type=int, nargs="+", default=[256, 1024],
+                    help="samples per compiled call on CPUs, each timed (divisors of the "
+                         "batches; default 256 1024)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
                          f"{FUNC_FULL_MAX}")
@@ -541,7 +557,8 @@ def main() -> None:
     meta["summary"] = summ
     meta["wall_s"] = time.perf_counter() - t0
     print()
-    print_table(summ, ["robot", "dtype", "batch", "analytical_us", "compiled_us", "jacfwd_us",
+    print_table(summ, ["robot", "dtype", "batch", "analytical_us", "compiled_us",
+                       "compiled_chunk", "jacfwd_us",
                        "jacrev_us", "pinocchio_us", "analytical/pinocchio(f64)",
                        "compiled/pinocchio(f64)", "func_best/analytical", "func_best/compiled"],
                 title=f"torque Jacobian, us per sample (median), {threads} threads, {device}")
