@@ -13,7 +13,7 @@ ones) this times, per sample, at several batch sizes and dtypes:
   at 1024, the trees (solo12, talos_reduced) at 256 (talos_reduced: 48 us per sample at
   256, 78 at 512);
   only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
-  the compile time is recorded;
+  the compile time (first call) is recorded and the timing repeats warm calls;
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
   ``inverse_dynamics``, differentiated w.r.t. a tangent perturbation ``q + T(q) dtheta``
   (``T = I`` for 1-DoF joints, ``blkdiag(R, J_r(r)^-1)`` for a free root: Pinocchio's and
@@ -209,20 +209,21 @@ def check_agreement(robot: str, device) -> dict:
 # --- timing ---------------------------------------------------------------------------------
 
 
-def time_point(fn, batch: int, budget_s: float, device) -> dict:
-    """Per-call and per-sample seconds: median of repeats within about ``budget_s``."""
+def first_call(fn, device) -> float:
+    """Seconds of one call of ``fn``."""
     sync = synchronizer(device)
     sync()
     t0 = time.perf_counter()
     fn()
     sync()
-    first = time.perf_counter() - t0
+    return time.perf_counter() - t0
+
+
+def time_point(fn, batch: int, budget_s: float, device) -> dict:
+    """Per-call and per-sample seconds: median of repeats within about ``budget_s``."""
+    first = first_call(fn, device)
     if first > budget_s / 2:                          # one more call is the single timing
-        sync()
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        t = time.perf_counter() - t0
+        t = first_call(fn, device)
         r = {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
     else:
         repeats = int(min(7, max(3, budget_s / max(first, 1e-9) / 2)))
@@ -277,9 +278,9 @@ def run_timings(args, device) -> list[dict]:
                         try:
                             fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache,
                                                chunk or B)
+                            if method == "compiled":   # compile first: time warm calls
+                                row["compile_s"] = first_call(fn, device)
                             row.update(time_point(fn, B, args.budget, device))
-                            if method == "compiled":
-                                row["compile_s"] = row["first_call_s"]
                         except Exception as e:  # a failing method is a result too
                             status = f"failed: {type(e).__name__}: {str(e)[:300]}"
                     row["status"] = status
