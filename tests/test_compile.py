@@ -30,9 +30,10 @@ CASES = {
 }
 
 
-@pytest.fixture(scope="module")
-def problem():
-    model = tree("floating_branched", seed=3)[0]
+@pytest.fixture(scope="module", params=["floating_branched", "serial_spherical"])
+def problem(request):
+    """A tree with a free root (descendant pairs masked) and a chain (all pairs related)."""
+    model = tree(request.param, seed=3)[0]
     q, qd, qdd = random_state(model, seed=4, batch=(5,))
     w = torch.randn(5, model.nv, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     return model, (q, qd, qdd, w)

@@ -121,8 +121,18 @@ def _force_columns(model: Model, wm: WorldMotion) -> Tensor:
     dl, a = model.dof_link, wm.a
     t2, t3, p3 = joint_variation_blocks(a, wm.nu[..., dl, :], wm.sigma[..., dl, :],
                                         wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
-    cols = (torch.cat((t2[..., 3:], t3), -1), torch.cat((a[..., 3:], p3), -1),
-            torch.cat((torch.zeros_like(a[..., :3]), 0.5 * a), -1))
+    return _stack_columns((torch.cat((t2[..., 3:], t3), -1), torch.cat((a[..., 3:], p3), -1),
+                           torch.cat((torch.zeros_like(a[..., :3]), 0.5 * a), -1)))
+
+
+def _stack_columns(cols: Sequence[Tensor]) -> Tensor:
+    """The d theta, d psi, d psidot columns (each *B, nv, k) of every DoF, (*B, nv, k, 3).
+
+    Under ``torch.compile`` the result is a view of a DoF-last tensor (*B, k, 3, nv): the
+    layout in which the fused assembly of :func:`_pair_products` reads it contiguously.
+    """
+    if torch.compiler.is_compiling():
+        return torch.stack([c.mT for c in cols], dim=-2).movedim(-1, -3)
     return torch.stack(cols, dim=-1)
 
 
@@ -228,9 +238,35 @@ def _descendant_columns(a: Tensor, C: Tensor, H: Tensor, f_world: Tensor) -> Ten
     :func:`_force_columns`, and per DoF the composite block ``H`` (*B, nv, 6, 9) and world
     joint wrench ``f_world`` (*B, nv, 6) of its link.
     """
-    Psi = H @ C
-    fa = force_cross_vec(f_world, a)[..., None]
-    return torch.cat((Psi[..., :1] - fa, Psi[..., 1:]), dim=-1)
+    Psi = (H @ C).unbind(-1)
+    return _stack_columns((Psi[0] - force_cross_vec(f_world, a), Psi[1], Psi[2]))
+
+
+def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
+                   desc: Tensor | None, out: Tensor | None = None) -> Tensor:
+    """Torque rows against all columns: ``ell_r . C_c`` on ancestor pairs, ``a_r . Psi_c``
+    on descendant pairs, zero elsewhere (:func:`torque_jacobian`), (*B, n_r, 3 nv).
+
+    ell (*B, n_r, 9), a (*B, n_r, 6): row factors; C (*B, nv, 9, 3), Psi (*B, nv, 6, 3):
+    columns (:func:`_force_columns`, :func:`_descendant_columns`); anc (n_r, nv) bool and
+    desc (n_r, nv) (None for chains, whose pairs are all related) select the pairs.
+    Eager: two batched products (the first into ``out``) and a select.  Under
+    ``torch.compile``: the 9- and 6-term sums written out on the DoF-last columns, which
+    inductor fuses into one vectorised kernel that writes each entry once (the products
+    and select write the output-sized tensor three times).
+    """
+    if not torch.compiler.is_compiling():
+        X = torch.matmul(ell, _flat_columns(C), out=out)
+        Y = a @ _flat_columns(Psi)
+        if desc is not None:
+            Y = Y.mul_(desc.repeat(1, 3))
+        return torch.where(anc.repeat(1, 3), X, Y, out=out)
+    Ct, Pt = C.movedim(-3, -1), Psi.movedim(-3, -1)                  # (*B, k, 3, nv)
+    X = sum(ell[..., :, k, None, None] * Ct[..., None, k, :, :] for k in range(9))
+    Y = sum(a[..., :, k, None, None] * Pt[..., None, k, :, :] for k in range(6))
+    if desc is not None:
+        Y = Y * desc[:, None, :]
+    return torch.where(anc[:, None, :], X, Y).flatten(-2)
 
 
 def _split(x: Tensor) -> Jacobian:
@@ -597,8 +633,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
 
-    anc = model.anc_dof[r].repeat(1, 3)
-    desc = None if model.is_chain else model.desc_dof[r].repeat(1, 3).to(model.dtype)
+    anc = model.anc_dof[r]
+    desc = None if model.is_chain else model.desc_dof[r].to(model.dtype)
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
@@ -606,12 +642,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         H = H[..., dl, :, :]                                   # per DoF, (*B, nv, 6, 9)
         Psi = _descendant_columns(a, C, H, f_joint[..., dl, :])
         ell = (a[..., None, :] @ H)[..., r, 0, :]                          # (*B, n_r, 9)
-        a = a[..., r, :]
-        anc_part = torch.matmul(ell, _flat_columns(C), out=out)
-        desc_part = a @ _flat_columns(Psi)
-        if desc is not None:                                  # zero on unrelated pairs
-            desc_part = desc_part.mul_(desc)
-        jac = _split(torch.where(anc, anc_part, desc_part, out=out))
+        jac = _split(_pair_products(ell, a[..., r, :], C, Psi, anc, desc, out))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
