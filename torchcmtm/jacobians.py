@@ -251,9 +251,10 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
     columns (:func:`_force_columns`, :func:`_descendant_columns`); anc (n_r, nv) bool and
     desc (n_r, nv) (None for chains, whose pairs are all related) select the pairs.
     Eager: two batched products (the first into ``out``) and a select.  Under
-    ``torch.compile``: the 9- and 6-term sums written out on the DoF-last columns, which
-    inductor fuses into one vectorised kernel that writes each entry once (the products
-    and select write the output-sized tensor three times).
+    ``torch.compile``: the 9- and 6-term sums written out (``addcmul``) on the columns
+    flattened to (*B, k, 3 nv), contiguous there (:func:`_stack_columns`), which inductor
+    fuses into one vectorised kernel that writes each entry once; the external batched
+    products and the select would write the output-sized tensor three times.
     """
     if not torch.compiler.is_compiling():
         X = torch.matmul(ell, _flat_columns(C), out=out)
@@ -261,12 +262,16 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
         if desc is not None:
             Y = Y.mul_(desc.repeat(1, 3))
         return torch.where(anc.repeat(1, 3), X, Y, out=out)
-    Ct, Pt = C.movedim(-3, -1), Psi.movedim(-3, -1)                  # (*B, k, 3, nv)
-    X = sum(ell[..., :, k, None, None] * Ct[..., None, k, :, :] for k in range(9))
-    Y = sum(a[..., :, k, None, None] * Pt[..., None, k, :, :] for k in range(6))
+    Cf, Pf = _flat_columns(C), _flat_columns(Psi)                    # (*B, k, 3 nv)
+    X = ell[..., :, 0, None] * Cf[..., None, 0, :]
+    for k in range(1, 9):
+        X = torch.addcmul(X, ell[..., :, k, None], Cf[..., None, k, :])
+    Y = a[..., :, 0, None] * Pf[..., None, 0, :]
+    for k in range(1, 6):
+        Y = torch.addcmul(Y, a[..., :, k, None], Pf[..., None, k, :])
     if desc is not None:
-        Y = Y * desc[:, None, :]
-    return torch.where(anc[:, None, :], X, Y).flatten(-2)
+        Y = Y * desc.repeat(1, 3)
+    return torch.where(anc.repeat(1, 3), X, Y)
 
 
 def _split(x: Tensor) -> Jacobian:
