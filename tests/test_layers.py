@@ -337,5 +337,5 @@ def test_torch_compile_smoke():
     layer = InverseDynamics(TREE, coords="q")
     x = state(TREE, (2,), seed=15, requires_grad=True)
     compiled = torch.compile(layer, backend="eager")
-    assert torch.equal(compiled(*x), layer(*x))
+    assert rel(compiled(*x), layer(*x)) < 1e-14        # compile-path forms: rounding only
     assert max(rel(a, b) for a, b in zip(grads(compiled, x), grads(layer, x))) < 1e-14

@@ -99,12 +99,27 @@ def from_levels(model: Model, parts: list[Tensor], dim: int) -> Tensor:
     return x
 
 
+def _accumulate_in_place() -> bool:
+    """Whether the level sums may accumulate in place in model order: not under
+    ``torch.func`` transforms, where ``index_select`` becomes a ``gather`` that saves its
+    input for the backward pass (a later in-place update would invalidate it)."""
+    return torch._C._functorch.peek_interpreter_stack() is None
+
+
 def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
     """``y_j = x_j + sum_{k in C(j)} y_k``: sums of a per-link tensor over subtrees.
 
     ``x`` has the links along ``dim``; level-by-level backward accumulation, one Python
-    iteration per tree depth (as eq. 38).  Returns a tensor of the shape of ``x``.
+    iteration per tree depth (as eq. 38): in place on a copy of ``x`` in model order, or
+    (under ``torch.func`` transforms) on slices reordered by level.  Returns a tensor of the
+    shape of ``x``.
     """
+    if _accumulate_in_place():
+        y = x.clone()
+        for d in range(model.n_levels - 1, 0, -1):
+            y.index_add_(dim, model.level_link_parents[d],
+                         y.index_select(dim, model.level_links[d]))
+        return y
     parts = to_levels(model, x, dim)
     for d in range(model.n_levels - 1, 0, -1):
         parts[d - 1] = parts[d - 1].index_add(dim, model.level_parent[d], parts[d])
@@ -114,7 +129,16 @@ def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
 def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> Tensor:
     """``y_k = sum_{j in P(k)} x_j``: sums of a per-link tensor over each link's strict
     ancestors (zero at the roots), or with ``inclusive`` over ``P^(k)``, the link and its
-    ancestors (eq. 33); level-by-level forward pass.  Same shape as ``x``."""
+    ancestors (eq. 33); level-by-level forward pass, accumulated as :func:`subtree_sum`.
+    Same shape as ``x``."""
+    if _accumulate_in_place():
+        y = x.clone() if inclusive else torch.zeros_like(x)
+        for d in range(1, model.n_levels):
+            parents = model.level_link_parents[d]
+            up = y.index_select(dim, parents)
+            y.index_add_(dim, model.level_links[d],
+                         up if inclusive else up + x.index_select(dim, parents))
+        return y
     parts = to_levels(model, x, dim)
     out = [parts[0] if inclusive else torch.zeros_like(parts[0])]
     for d in range(1, model.n_levels):

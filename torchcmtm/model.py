@@ -206,18 +206,25 @@ class Model:
         n_levels = max(depth) + 1
         self.levels: list[tuple[int, int]] = []
         self.level_parent: list[Tensor | None] = []
+        # per level, in model order: its links and their parents (None at the roots)
+        self.level_links: list[Tensor] = []
+        self.level_link_parents: list[Tensor | None] = []
         start = 0
         for d in range(n_levels):
             links = [i for i in order if depth[i] == d]
             end = start + len(links)
             self.levels.append((start, end))
+            self.level_links.append(torch.tensor(links, dtype=torch.long, device=dev))
             if d == 0:
                 self.level_parent.append(None)
+                self.level_link_parents.append(None)
             else:
                 prev_start = self.levels[d - 1][0]
                 self.level_parent.append(torch.tensor(
                     [pos[self.parents[i]] - prev_start for i in links], dtype=torch.long,
                     device=dev))
+                self.level_link_parents.append(torch.tensor(
+                    [self.parents[i] for i in links], dtype=torch.long, device=dev))
             start = end
         # ancestor table: anc[j, k] = k in P^(j) = {j and its ancestors} (eq. 33)
         anc = torch.zeros(L, L, dtype=torch.bool)
