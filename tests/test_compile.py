@@ -59,3 +59,21 @@ def test_compiled_motion_cross_product_equals_the_operator():
     torch._dynamo.reset()
     compiled = torch.compile(matmul_motion_cross, backend="aot_eager", fullgraph=True)
     assert rel_err(compiled(X, v), X @ motion_cross(v)) < 1e-15
+
+
+@pytest.mark.parametrize("name", ["cross_motion", "cross_motion_T", "force_cross_vec"])
+def test_compiled_cross_products_equal_the_operators(name):
+    """Eager, these are products with the 6x6 operators; under compile, cross products of the
+    halves.  Both equal ``[a .] b``, ``[a .]^T b`` and ``[a .]_force b`` formed as matrices."""
+    from torchcmtm import spatial
+
+    g = torch.Generator().manual_seed(3)
+    a, b = torch.randn(2, 4, 3, 6, dtype=torch.float64, generator=g)
+    want = {"cross_motion": spatial.motion_cross(a) @ b[..., None],
+            "cross_motion_T": spatial.motion_cross(a).mT @ b[..., None],
+            "force_cross_vec": spatial.force_cross(a) @ b[..., None]}[name][..., 0]
+    fn = getattr(spatial, name)
+    torch._dynamo.reset()
+    compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
+    assert rel_err(fn(a, b), want) < 1e-15
+    assert rel_err(compiled(a, b), want) < 1e-15
