@@ -248,8 +248,8 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
     on descendant pairs, zero elsewhere (:func:`torque_jacobian`), (*B, n_r, 3 nv).
 
     ell (*B, n_r, 9), a (*B, n_r, 6): row factors; C (*B, nv, 9, 3), Psi (*B, nv, 6, 3):
-    columns (:func:`_force_columns`, :func:`_descendant_columns`); anc (n_r, nv) bool and
-    desc (n_r, nv) (None for chains, whose pairs are all related) select the pairs.
+    columns (:func:`_force_columns`, :func:`_descendant_columns`); anc (n_r, 3 nv) bool and
+    desc (n_r, 3 nv) (None for chains, whose pairs are all related) select the pairs.
     Eager: two batched products (the first into ``out``) and a select.  Under
     ``torch.compile``: the 9- and 6-term sums written out (``addcmul``) on the columns
     flattened to (*B, k, 3 nv), contiguous there (:func:`_stack_columns`), which inductor
@@ -260,8 +260,8 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
         X = torch.matmul(ell, _flat_columns(C), out=out)
         Y = a @ _flat_columns(Psi)
         if desc is not None:
-            Y = Y.mul_(desc.repeat(1, 3))
-        return torch.where(anc.repeat(1, 3), X, Y, out=out)
+            Y = Y.mul_(desc)
+        return torch.where(anc, X, Y, out=out)
     Cf, Pf = _flat_columns(C), _flat_columns(Psi)                    # (*B, k, 3 nv)
     X = ell[..., :, 0, None] * Cf[..., None, 0, :]
     for k in range(1, 9):
@@ -270,8 +270,8 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
     for k in range(1, 6):
         Y = torch.addcmul(Y, a[..., :, k, None], Pf[..., None, k, :])
     if desc is not None:
-        Y = Y * desc.repeat(1, 3)
-    return torch.where(anc.repeat(1, 3), X, Y)
+        Y = Y * desc
+    return torch.where(anc, X, Y)
 
 
 def _split(x: Tensor) -> Jacobian:
@@ -638,8 +638,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
 
-    anc = model.anc_dof[r]
-    desc = None if model.is_chain else model.desc_dof[r].to(model.dtype)
+    anc = model.anc_dof[r].repeat(1, 3)                        # per output column
+    desc = None if model.is_chain else model.desc_dof[r].repeat(1, 3).to(model.dtype)
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)

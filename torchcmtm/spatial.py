@@ -516,11 +516,6 @@ def cross_motion(a: Tensor, b: Tensor) -> Tensor:
 
 
 def cross_motion_T(v: Tensor, f: Tensor) -> Tensor:
-    """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16); eager:
+    """``[v .]^T f = [f .] v`` for a twist v and a wrench f (*, 6) (eqs. 13, 16):
     :func:`force_cross_vec`."""
-    if not torch.compiler.is_compiling():
-        return force_cross_vec(f, v)
-    w = v[..., 3:]
-    lin = -cross(w, f[..., :3])
-    ang = -cross(v[..., :3], f[..., :3]) - cross(w, f[..., 3:])
-    return torch.cat((lin, ang), dim=-1)
+    return force_cross_vec(f, v)
