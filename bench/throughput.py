@@ -9,11 +9,11 @@ ones) this times, per sample, at several batch sizes and dtypes:
   chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library's own CPU
   chunking is a Python loop that dynamo would unroll.  Each chunk size of
   ``--compile-chunk`` (default 256 and 1024) is compiled and timed, one row each, and the
-  summary takes the fastest per robot: on the 2-core VM the chains (panda, ur5) are fastest
-  at 1024, the trees (solo12, talos_reduced) at 256 (talos_reduced: 48 us per sample at
-  256, 78 at 512);
-  only with ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and
-  the compile time (first call) is recorded and the timing repeats warm calls;
+  summary takes the fastest per robot.  On CPUs inductor gets ``COMPILE_OPTIONS_CPU``
+  (128-bit vectors, see there).  Only with ``--compile``: compiling takes about a minute per
+  shape on a 2-core CPU, and the compile time (first call) is recorded, the timing repeats
+  warm calls, and the first chunk's result is compared with eager (``max_abs_diff``);
+  ``--compile-default`` also times inductor's default options (``compiled_default``);
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
   ``inverse_dynamics``, differentiated w.r.t. a tangent perturbation ``q + T(q) dtheta``
   (``T = I`` for 1-DoF joints, ``blkdiag(R, J_r(r)^-1)`` for a free root: Pinocchio's and
@@ -155,6 +155,13 @@ def adam_status() -> str | None:
     return None
 
 
+# Inductor's CPU kernels vectorise the innermost dimension, which here is mostly a 3-, 6- or
+# 9-wide block: with 128-bit vectors (2 doubles) fewer lanes idle than with the default
+# (on an AVX-512 CPU 16 doubles per VectorizedN).  ``--compile-default`` times the default
+# in the same run (the ``compiled_default/compiled`` column of the summary).
+COMPILE_OPTIONS_CPU = {"cpp.simdlen": 128}
+
+
 def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
                   chunk: int = 256):
     """A zero-argument callable running one method on the whole batch (``compiled``: in
@@ -163,11 +170,12 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
         return functools.partial(torchcmtm.inverse_dynamics, model, q, qd, qdd)
-    if method == "compiled":      # compiled per chunk: dynamo would unroll the chunk loop
-        fn = compiled_cache.setdefault(id(model), torch.compile(
+    if method in ("compiled", "compiled_default"):   # per chunk: dynamo would unroll a loop
+        tuned = method == "compiled" and q.device.type == "cpu"
+        fn = compiled_cache.setdefault((id(model), method), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),
-            dynamic=False))
+            dynamic=False, options=COMPILE_OPTIONS_CPU if tuned else None))
         n = q.shape[0]
         chunk = n if q.device.type != "cpu" else min(n, chunk)
         if n % chunk:
@@ -204,6 +212,15 @@ def check_agreement(robot: str, device) -> dict:
     out["id_pinocchio"] = float((torch.from_numpy(pl.rnea()) - tau).abs().max())
     out["jacobian_scale"] = max(float(x.abs().max()) for x in ref)
     return out
+
+
+def compiled_difference(fn, model, q, qd, qdd) -> float:
+    """Max |difference| of the compiled Jacobian (the first chunk of ``fn``'s batch) from
+    eager ``torque_jacobian``."""
+    got = fn()[0]
+    n = got[0].shape[0]
+    want = torchcmtm.torque_jacobian(model, q[:n], qd[:n], qdd[:n])
+    return max(float((a - b).abs().max()) for a, b in zip(got, want))
 
 
 # --- timing ---------------------------------------------------------------------------------
@@ -249,7 +266,10 @@ def run_timings(args, device) -> list[dict]:
                 methods = [("analytical", None), ("id_torchcmtm", None)]
                 if args.compile and B in args.compile_batches:
                     chunks = args.compile_chunk if device.type == "cpu" else [B]
-                    methods += [("compiled", c) for c in dict.fromkeys(min(c, B) for c in chunks)]
+                    chunks = list(dict.fromkeys(min(c, B) for c in chunks))
+                    methods += [("compiled", c) for c in chunks]
+                    if args.compile_default:
+                        methods += [("compiled_default", c) for c in chunks]
                 methods += [("jacfwd", None), ("jacrev", None)]
                 if dname == "float64":
                     methods += [("pinocchio", None), ("id_pinocchio", None)]
@@ -278,8 +298,10 @@ def run_timings(args, device) -> list[dict]:
                         try:
                             fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache,
                                                chunk or B)
-                            if method == "compiled":   # compile first: time warm calls
+                            if method.startswith("compiled"):   # compile, time warm calls
                                 row["compile_s"] = first_call(fn, device)
+                                row["max_abs_diff"] = compiled_difference(fn, model, q, qd,
+                                                                          qdd)
                             row.update(time_point(fn, B, args.budget, device))
                         except Exception as e:  # a failing method is a result too
                             status = f"failed: {type(e).__name__}: {str(e)[:300]}"
@@ -430,9 +452,11 @@ def summary(rows: list[dict]) -> list[dict]:
         if "compiled" in ok:
             s["compiled_chunk"] = next(r["chunk"] for r in here if r["method"] == "compiled"
                                        and r["per_sample_us"] == ok["compiled"])
-        for m in ("analytical", "compiled", "jacfwd", "jacrev", "pinocchio", "id_torchcmtm",
-                  "id_pinocchio"):
+        for m in ("analytical", "compiled", "compiled_default", "jacfwd", "jacrev", "pinocchio",
+                  "id_torchcmtm", "id_pinocchio"):
             s[f"{m}_us"] = ok.get(m)
+        if "compiled" in ok and "compiled_default" in ok:
+            s["compiled_default/compiled"] = ok["compiled_default"] / ok["compiled"]
         a = ok.get("analytical")
         s["analytical/pinocchio(f64)"] = a / pin_us if a and pin_us else None
         s["compiled/pinocchio(f64)"] = ok["compiled"] / pin_us if "compiled" in ok and pin_us \
@@ -455,6 +479,7 @@ def plot(rows: list[dict], path: Path) -> None:
     robots = [r for r in ROBOTS if any(x["robot"] == r for x in rows)]
     fig, axes = plt.subplots(1, len(robots), figsize=(4.2 * len(robots), 4.0), squeeze=False)
     styles = {"analytical": ("tab:blue", "o"), "compiled": ("tab:cyan", "D"),
+              "compiled_default": ("tab:purple", "d"),
               "jacfwd": ("tab:orange", "s"), "jacrev": ("tab:red", "^"),
               "pinocchio": ("black", "x"), "id_torchcmtm": ("tab:green", "."),
               "id_pinocchio": ("gray", "+")}
@@ -494,6 +519,9 @@ def main() -> None:
     ap.add_argument("--compile-chunk", type=int, nargs="+", default=[256, 1024],
                     help="samples per compiled call on CPUs, each timed (divisors of the "
                          "batches; default 256 1024)")
+    ap.add_argument("--compile-default", action="store_true",
+                    help="with --compile, also time inductor's default options on CPUs "
+                         "(compiled_default; compiled uses COMPILE_OPTIONS_CPU)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
                          f"{FUNC_FULL_MAX}")
@@ -549,6 +577,8 @@ def main() -> None:
                     title="peak memory growth (float64)")
         print(f"wrote {write_results(result_stem('throughput_memory', threads), mem, meta)}")
         return
+    if args.compile:
+        meta["compile_options_cpu"] = COMPILE_OPTIONS_CPU
     meta["agreement_max_abs_diff"] = {r: check_agreement(r, device) for r in args.robots}
     rows = run_timings(args, device)
     mem = [] if args.no_memory else run_memory(args, device)
@@ -561,7 +591,8 @@ def main() -> None:
     print_table(summ, ["robot", "dtype", "batch", "analytical_us", "compiled_us",
                        "compiled_chunk", "jacfwd_us",
                        "jacrev_us", "pinocchio_us", "analytical/pinocchio(f64)",
-                       "compiled/pinocchio(f64)", "func_best/analytical", "func_best/compiled"],
+                       "compiled/pinocchio(f64)", "func_best/analytical", "func_best/compiled",
+                       "compiled_default_us", "compiled_default/compiled"],
                 title=f"torque Jacobian, us per sample (median), {threads} threads, {device}")
     print()
     print_table(summ, ["robot", "dtype", "batch", "id_torchcmtm_us", "id_pinocchio_us",

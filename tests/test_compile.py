@@ -18,6 +18,8 @@ pytestmark = pytest.mark.slow
 CASES = {
     "torque_jacobian": lambda m, q, qd, qdd, w: tuple(
         tc.torque_jacobian(m, q, qd, qdd, chunk_size=None)),
+    "torque_jacobian_rows": lambda m, q, qd, qdd, w: tuple(
+        tc.torque_jacobian(m, q, qd, qdd, rows=[m.joint_names[-1], 0], chunk_size=None)),
     "torque_jacobian_q": lambda m, q, qd, qdd, w: tuple(
         tc.torque_jacobian(m, q, qd, qdd, coords="q", chunk_size=None)),
     "torque_vjp_q": lambda m, q, qd, qdd, w: tuple(
@@ -77,3 +79,16 @@ def test_compiled_cross_products_equal_the_operators(name):
     compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
     assert rel_err(fn(a, b), want) < 1e-15
     assert rel_err(compiled(a, b), want) < 1e-15
+
+
+@pytest.mark.parametrize("simdlen", [None, 128])
+def test_inductor_code_equals_eager(problem, simdlen):
+    """Inductor's generated C++ (its default vector width, and the 128-bit vectors that
+    ``bench/throughput.py`` uses on CPUs) gives the eager torque Jacobian."""
+    model, (q, qd, qdd, _) = problem
+    torch._dynamo.reset()
+    fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True,
+                       options=None if simdlen is None else {"cpp.simdlen": simdlen})
+    for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
+            model, q, qd, qdd, None), strict=True):
+        assert rel_err(got, want) < 1e-13

@@ -141,12 +141,17 @@ def joint_variation_blocks(a: Tensor, nu: Tensor, sigma: Tensor, alpha: Tensor,
     ``theta_3 = ([alpha .] a + [nu .]^2 a - [varsigma .] a + [sigma .]^2 a) / 2
     - [nu .][sigma .] a`` and ``psi_3 = [nu .] a - [sigma .] a / 2``.
 
-    The products with ``a`` on the right are one matrix product, ``[x .] a = -[a .] x`` for
-    ``x = nu, sigma, alpha - varsigma``; then ``theta_3 = [(alpha - varsigma) .] a / 2 +
-    [nu .] ([nu .] a / 2 - [sigma .] a) + [sigma .] [sigma .] a / 2``.
+    The products with ``a`` on the right, ``[x .] a`` for ``x = nu, sigma, alpha -
+    varsigma``, are in eager mode one matrix product, ``[x .] a = -[a .] x`` (under
+    ``torch.compile`` three :func:`~torchcmtm.spatial.cross_motion`, which inductor fuses);
+    then ``theta_3 = [(alpha - varsigma) .] a / 2 + [nu .] ([nu .] a / 2 - [sigma .] a) +
+    [sigma .] [sigma .] a / 2``.
     """
-    x = torch.stack(torch.broadcast_tensors(nu, sigma, alpha - varsigma), dim=-1)
-    n_a, s_a, d_a = (-(motion_cross(a) @ x)).unbind(-1)
+    if torch.compiler.is_compiling():
+        n_a, s_a, d_a = (cross_motion(x, a) for x in (nu, sigma, alpha - varsigma))
+    else:
+        x = torch.stack(torch.broadcast_tensors(nu, sigma, alpha - varsigma), dim=-1)
+        n_a, s_a, d_a = (-(motion_cross(a) @ x)).unbind(-1)
     theta3 = 0.5 * d_a + cross_motion(nu, 0.5 * n_a - s_a) + 0.5 * cross_motion(sigma, s_a)
     return n_a - s_a, theta3, n_a - 0.5 * s_a
 

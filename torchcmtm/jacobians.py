@@ -100,8 +100,8 @@ class Jacobian(NamedTuple):
 def _variations(model: Model, wm: WorldMotion) -> Tensor:
     """:func:`~torchcmtm.cmtm.joint_variation_world` of every DoF, (*B, nv, 3, 3, 6)."""
     dl = model.dof_link
-    return joint_variation_world(wm.a, wm.nu[..., dl, :], wm.sigma[..., dl, :],
-                                 wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
+    return joint_variation_world(wm.a, *(x.index_select(-2, dl) for x in (
+        wm.nu, wm.sigma, wm.alpha, wm.varsigma)))
 
 
 def _column_matrix(rho: Tensor) -> Tensor:
@@ -119,8 +119,8 @@ def _force_columns(model: Model, wm: WorldMotion) -> Tensor:
     ``G``, see :func:`_link_quantities`).
     """
     dl, a = model.dof_link, wm.a
-    t2, t3, p3 = joint_variation_blocks(a, wm.nu[..., dl, :], wm.sigma[..., dl, :],
-                                        wm.alpha[..., dl, :], wm.varsigma[..., dl, :])
+    t2, t3, p3 = joint_variation_blocks(a, *(x.index_select(-2, dl) for x in (
+        wm.nu, wm.sigma, wm.alpha, wm.varsigma)))
     return _stack_columns((torch.cat((t2[..., 3:], t3), -1), torch.cat((a[..., 3:], p3), -1),
                            torch.cat((torch.zeros_like(a[..., :3]), 0.5 * a), -1)))
 
@@ -193,7 +193,8 @@ def _link_quantities(model: Model, R: Tensor, p: Tensor, nu: Tensor,
 def _force_blocks(x: Tensor) -> Tensor:
     """``H = [G_r, 2 M]`` (*, 6, 9) from quantities (*, 28+) of :func:`_link_quantities`."""
     x = x[..., :28]
-    return (x @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)).unflatten(-1, (6, 9))
+    H = x.reshape(-1, 28) @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)    # one mm
+    return H.view(x.shape[:-1] + (6, 9))
 
 
 def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | None = None,
@@ -238,6 +239,13 @@ def _descendant_columns(a: Tensor, C: Tensor, H: Tensor, f_world: Tensor) -> Ten
     :func:`_force_columns`, and per DoF the composite block ``H`` (*B, nv, 6, 9) and world
     joint wrench ``f_world`` (*B, nv, 6) of its link.
     """
+    if torch.compiler.is_compiling():        # DoF-last, as _stack_columns: one fused pass
+        Ht, Ct = H.movedim(-3, -1), C.movedim(-3, -1)        # (*B, 6, 9, nv), (*B, 9, 3, nv)
+        P = Ht[..., :, 0, None, :] * Ct[..., None, 0, :, :]
+        for k in range(1, 9):
+            P = torch.addcmul(P, Ht[..., :, k, None, :], Ct[..., None, k, :, :])
+        P0 = P[..., 0, :] - force_cross_vec(f_world, a).mT
+        return torch.stack((P0, P[..., 1, :], P[..., 2, :]), dim=-2).movedim(-1, -3)
     Psi = (H @ C).unbind(-1)
     return _stack_columns((Psi[0] - force_cross_vec(f_world, a), Psi[1], Psi[2]))
 
@@ -631,23 +639,24 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    if rows is None:
-        r = torch.arange(model.nv, device=model.device)
-    else:
+    anc, desc = model.anc_cols, None if model.is_chain else model.desc_cols
+    r = None                                                   # all rows
+    if rows is not None:
         joints = [rows] if isinstance(rows, (int, str)) else list(rows)
         r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
                          device=model.device)
-
-    anc = model.anc_dof[r].repeat(1, 3)                        # per output column
-    desc = None if model.is_chain else model.desc_dof[r].repeat(1, 3).to(model.dtype)
+        anc, desc = anc[r], None if desc is None else desc[r]
+    n_r = model.nv if r is None else r.numel()
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         dl = model.dof_link
-        H = H[..., dl, :, :]                                   # per DoF, (*B, nv, 6, 9)
-        Psi = _descendant_columns(a, C, H, f_joint[..., dl, :])
-        ell = (a[..., None, :] @ H)[..., r, 0, :]                          # (*B, n_r, 9)
-        jac = _split(_pair_products(ell, a[..., r, :], C, Psi, anc, desc, out))
+        H = H.index_select(-3, dl)                             # per DoF, (*B, nv, 6, 9)
+        Psi = _descendant_columns(a, C, H, f_joint.index_select(-2, dl))
+        ell, a_r = (a[..., None, :] @ H)[..., 0, :], a                      # (*B, nv, 9)
+        if r is not None:                                      # the rows', (*B, n_r, ...)
+            ell, a_r = ell.index_select(-2, r), a.index_select(-2, r)
+        jac = _split(_pair_products(ell, a_r, C, Psi, anc, desc, out))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
@@ -658,7 +667,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
               and torch._C._functorch.peek_interpreter_stack() is None
               and not _needs_grad(model, q, qd, qdd, gravity, f_ext))
     out = _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
-                           chunk_size, (r.numel(), 3 * model.nv) if direct else None)
+                           chunk_size, (n_r, 3 * model.nv) if direct else None)
     return _split(out) if direct else out
 
 
@@ -705,8 +714,8 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
             wa.new_zeros(shape + (model.n_links, 6)).index_add(-2, dl, wa)
         lam = subtree_sum(model, (b[..., None, :] @ H)[..., 0, :], -2)           # (*B, L, 9)
         gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
-        u = (lam + (gam[..., None, :] @ H)[..., 0, :])[..., dl, :]               # (*B, nv, 9)
-        z = force_cross_vec(f_joint, gam)[..., dl, :]                            # (*B, nv, 6)
+        u = (lam + (gam[..., None, :] @ H)[..., 0, :]).index_select(-2, dl)      # (*B, nv, 9)
+        z = force_cross_vec(f_joint, gam).index_select(-2, dl)                   # (*B, nv, 6)
         out = (u[..., None, :] @ C)[..., 0, :]                                   # (*B, nv, 3)
         out = torch.cat((out[..., :1] + (z * a).sum(-1, keepdim=True), out[..., 1:]), dim=-1)
         out = out.mT.flatten(-2)

@@ -238,6 +238,9 @@ class Model:
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
         self.is_chain = bool((self.anc_dof | self.desc_dof).all())  # every DoF pair related
+        # the same per Jacobian column [theta | psi | psidot], (nv, 3 nv); desc as 0/1 weights
+        self.anc_cols = self.anc_dof.repeat(1, 3)
+        self.desc_cols = self.desc_dof.repeat(1, 3).to(dt)
         # joint-type groups for vectorised joint transforms
         self.type_links: dict[JointType, Tensor] = {}
         self.type_dofs: dict[JointType, Tensor] = {}
