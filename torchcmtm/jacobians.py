@@ -191,9 +191,11 @@ def _link_quantities(model: Model, R: Tensor, p: Tensor, nu: Tensor,
 
 
 def _force_blocks(x: Tensor) -> Tensor:
-    """``H = [G_r, 2 M]`` (*, 6, 9) from quantities (*, 28+) of :func:`_link_quantities`."""
+    """``H = [G_r, 2 M]`` (*, 6, 9) from quantities (*, 28+) of :func:`_link_quantities`:
+    one matrix product of all rows with the (28, 54) map (under ``torch.compile`` too, where
+    it is faster than the entries written out)."""
     x = x[..., :28]
-    H = x.reshape(-1, 28) @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)    # one mm
+    H = x.reshape(-1, 28) @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)
     return H.view(x.shape[:-1] + (6, 9))
 
 
@@ -237,9 +239,12 @@ def _descendant_columns(a: Tensor, C: Tensor, H: Tensor, f_world: Tensor) -> Ten
     ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a = H^_k C - [f^w_k .] a`` (the last term for
     d theta only), with the world axes ``a`` (*B, nv, 6), the columns ``C`` of
     :func:`_force_columns`, and per DoF the composite block ``H`` (*B, nv, 6, 9) and world
-    joint wrench ``f_world`` (*B, nv, 6) of its link.
+    joint wrench ``f_world`` (*B, nv, 6) of its link.  Eager: a batched product of the 6x9
+    and 9x3 blocks; under ``torch.compile`` the 9-term sums on DoF-last views (the layout of
+    :func:`_stack_columns`), which inductor fuses into one pass instead of an external
+    batched matmul over every DoF.
     """
-    if torch.compiler.is_compiling():        # DoF-last, as _stack_columns: one fused pass
+    if torch.compiler.is_compiling():
         Ht, Ct = H.movedim(-3, -1), C.movedim(-3, -1)        # (*B, 6, 9, nv), (*B, 9, 3, nv)
         P = Ht[..., :, 0, None, :] * Ct[..., None, 0, :, :]
         for k in range(1, 9):
