@@ -9,10 +9,11 @@ ones) this times, per sample, at several batch sizes and dtypes:
   chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library's own CPU
   chunking is a Python loop that dynamo would unroll.  Each chunk size of
   ``--compile-chunk`` (default 256 and 1024) is compiled and timed, one row each, and the
-  summary takes the fastest per robot.  On CPUs inductor gets ``COMPILE_OPTIONS_CPU``
-  (128-bit vectors, see there).  Only with ``--compile``: compiling takes about a minute per
-  shape on a 2-core CPU, and the compile time (first call) is recorded, the timing repeats
-  warm calls, and the first chunk's result is compared with eager (``max_abs_diff``);
+  summary takes the fastest per robot.  On CPUs inductor gets
+  ``torchcmtm.COMPILE_OPTIONS_CPU`` (128-bit vectors, see there).  Only with
+  ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and the compile
+  time (first call) is recorded, the timing repeats warm calls, and the first chunk's
+  result is compared with eager (``max_abs_diff``);
   ``--compile-default`` also times inductor's default options (``compiled_default``);
 * ``jacfwd`` / ``jacrev``: ``torch.func.vmap`` of ``jacfwd`` / ``jacrev`` of torchcmtm's own
   ``inverse_dynamics``, differentiated w.r.t. a tangent perturbation ``q + T(q) dtheta``
@@ -155,13 +156,6 @@ def adam_status() -> str | None:
     return None
 
 
-# Inductor's CPU kernels vectorise the innermost dimension, which here is mostly a 3-, 6- or
-# 9-wide block: with 128-bit vectors (2 doubles) fewer lanes idle than with the default
-# (on an AVX-512 CPU 16 doubles per VectorizedN).  ``--compile-default`` times the default
-# in the same run (the ``compiled_default/compiled`` column of the summary).
-COMPILE_OPTIONS_CPU = {"cpp.simdlen": 128}
-
-
 def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
                   chunk: int = 256):
     """A zero-argument callable running one method on the whole batch (``compiled``: in
@@ -175,7 +169,7 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
         fn = compiled_cache.setdefault((id(model), method), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),
-            dynamic=False, options=COMPILE_OPTIONS_CPU if tuned else None))
+            dynamic=False, options=torchcmtm.COMPILE_OPTIONS_CPU if tuned else None))
         n = q.shape[0]
         chunk = n if q.device.type != "cpu" else min(n, chunk)
         if n % chunk:
@@ -521,7 +515,7 @@ def main() -> None:
                          "batches; default 256 1024)")
     ap.add_argument("--compile-default", action="store_true",
                     help="with --compile, also time inductor's default options on CPUs "
-                         "(compiled_default; compiled uses COMPILE_OPTIONS_CPU)")
+                         "(compiled_default; compiled uses torchcmtm.COMPILE_OPTIONS_CPU)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
                          f"{FUNC_FULL_MAX}")
@@ -578,7 +572,7 @@ def main() -> None:
         print(f"wrote {write_results(result_stem('throughput_memory', threads), mem, meta)}")
         return
     if args.compile:
-        meta["compile_options_cpu"] = COMPILE_OPTIONS_CPU
+        meta["compile_options_cpu"] = torchcmtm.COMPILE_OPTIONS_CPU
     meta["agreement_max_abs_diff"] = {r: check_agreement(r, device) for r in args.robots}
     rows = run_timings(args, device)
     mem = [] if args.no_memory else run_memory(args, device)

@@ -81,14 +81,13 @@ def test_compiled_cross_products_equal_the_operators(name):
     assert rel_err(compiled(a, b), want) < 1e-15
 
 
-@pytest.mark.parametrize("simdlen", [None, 128])
-def test_inductor_code_equals_eager(problem, simdlen):
-    """Inductor's generated C++ (its default vector width, and the 128-bit vectors that
-    ``bench/throughput.py`` uses on CPUs) gives the eager torque Jacobian."""
+@pytest.mark.parametrize("options", [None, tc.COMPILE_OPTIONS_CPU], ids=["default", "cpu"])
+def test_inductor_code_equals_eager(problem, options):
+    """Inductor's generated C++ (its default options, and ``COMPILE_OPTIONS_CPU``) gives the
+    eager torque Jacobian."""
     model, (q, qd, qdd, _) = problem
     torch._dynamo.reset()
-    fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True,
-                       options=None if simdlen is None else {"cpp.simdlen": simdlen})
+    fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True, options=options)
     for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
             model, q, qd, qdd, None), strict=True):
         assert rel_err(got, want) < 1e-13

@@ -1,5 +1,6 @@
 """torchcmtm: batched kinematics, inverse dynamics and their analytical Jacobians (CMTM)."""
 
+from ._batching import COMPILE_OPTIONS_CPU
 from ._checks import check_finite
 from .centroidal import (
     Centroidal,
@@ -52,6 +53,7 @@ from .simulation import (
 )
 
 __all__ = [
+    "COMPILE_OPTIONS_CPU",
     "Model",
     "ModelBuilder",
     "JointType",

@@ -22,6 +22,17 @@ from .model import _PARAM_DIMS
 _CHUNK_ELEMENTS = 2**18
 _MIN_CHUNK = 128
 
+# ``torch.compile(..., options=COMPILE_OPTIONS_CPU)`` for this library's functions on CPUs:
+# inductor vectorises the innermost dimension, here mostly a 3-, 6- or 9-wide block, and its
+# default width (16 doubles per vector on AVX-512) leaves most lanes idle; with 128-bit
+# vectors the compiled torque Jacobian is faster (bench/throughput.py --compile-default)
+COMPILE_OPTIONS_CPU = {"cpp.simdlen": 128}
+
+
+def under_func_transform() -> bool:
+    """Whether a ``torch.func`` transform (vmap, jacfwd, jacrev, ...) is tracing the call."""
+    return torch._C._functorch.peek_interpreter_stack() is not None
+
 
 def default_chunk(model) -> int | None:
     """Samples per chunk: None (no chunking) off the CPU and under ``torch.compile``.

@@ -44,7 +44,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._batching import default_chunk, in_chunks
+from ._batching import default_chunk, in_chunks, under_func_transform
 from ._checks import as_state, as_vector
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext
@@ -97,11 +97,15 @@ class Jacobian(NamedTuple):
 # --- shared building blocks ------------------------------------------------------------------
 
 
+def _dof_motion(model: Model, wm: WorldMotion) -> tuple[Tensor, ...]:
+    """The world axes and, of each DoF's link, ``nu, sigma, alpha, varsigma`` (*B, nv, 6)."""
+    return (wm.a,) + tuple(x.index_select(-2, model.dof_link)
+                           for x in (wm.nu, wm.sigma, wm.alpha, wm.varsigma))
+
+
 def _variations(model: Model, wm: WorldMotion) -> Tensor:
     """:func:`~torchcmtm.cmtm.joint_variation_world` of every DoF, (*B, nv, 3, 3, 6)."""
-    dl = model.dof_link
-    return joint_variation_world(wm.a, *(x.index_select(-2, dl) for x in (
-        wm.nu, wm.sigma, wm.alpha, wm.varsigma)))
+    return joint_variation_world(*_dof_motion(model, wm))
 
 
 def _column_matrix(rho: Tensor) -> Tensor:
@@ -118,9 +122,8 @@ def _force_columns(model: Model, wm: WorldMotion) -> Tensor:
     ``(a[3:], psi_3)`` and ``(0, a / 2)`` (the linear half of rho2 meets the zero half of
     ``G``, see :func:`_link_quantities`).
     """
-    dl, a = model.dof_link, wm.a
-    t2, t3, p3 = joint_variation_blocks(a, *(x.index_select(-2, dl) for x in (
-        wm.nu, wm.sigma, wm.alpha, wm.varsigma)))
+    a = wm.a
+    t2, t3, p3 = joint_variation_blocks(*_dof_motion(model, wm))
     return _stack_columns((torch.cat((t2[..., 3:], t3), -1), torch.cat((a[..., 3:], p3), -1),
                            torch.cat((torch.zeros_like(a[..., :3]), 0.5 * a), -1)))
 
@@ -585,7 +588,8 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     blocks = _pair_blocks(model, sel, H, _flat_columns(C))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
     dl = model.dof_link
-    Psi = _flat_columns(_descendant_columns(wm.a, C, H[..., dl, :, :], f_joint[..., dl, :]))
+    Psi = _flat_columns(_descendant_columns(wm.a, C, H.index_select(-3, dl),
+                                            f_joint.index_select(-2, dl)))
     Psi = Psi.unsqueeze(-3)
     blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
     jac = _split(_to_local_wrench(wm, sel, blocks))
@@ -669,7 +673,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     # tangent Jacobians without autograd or torch.func transforms (out= arguments support
     # neither) are written chunk by chunk into one output
     direct = (coords == "tangent" and not torch.compiler.is_compiling()
-              and torch._C._functorch.peek_interpreter_stack() is None
+              and not under_func_transform()
               and not _needs_grad(model, q, qd, qdd, gravity, f_ext))
     out = _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext,
                            chunk_size, (n_r, 3 * model.nv) if direct else None)

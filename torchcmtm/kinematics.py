@@ -15,6 +15,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ._batching import under_func_transform
 from ._checks import as_state, as_vector
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
@@ -103,7 +104,7 @@ def _accumulate_in_place() -> bool:
     """Whether the level sums may accumulate in place in model order: not under
     ``torch.func`` transforms, where ``index_select`` becomes a ``gather`` that saves its
     input for the backward pass (a later in-place update would invalidate it)."""
-    return torch._C._functorch.peek_interpreter_stack() is None
+    return not under_func_transform()
 
 
 def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
