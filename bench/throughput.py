@@ -10,7 +10,7 @@ ones) this times, per sample, at several batch sizes and dtypes:
   chunking is a Python loop that dynamo would unroll.  Each chunk size of
   ``--compile-chunk`` (default 256 and 1024) is compiled and timed, one row each, and the
   summary takes the fastest per robot.  On CPUs inductor gets
-  ``torchcmtm.COMPILE_OPTIONS_CPU`` (128-bit vectors, see there).  Only with
+  ``torchcmtm.compile_options("cpu")`` (128-bit vectors, fused multiply-adds).  Only with
   ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and the compile
   time (first call) is recorded, the timing repeats warm calls, and the first chunk's
   result is compared with eager (``max_abs_diff``);
@@ -57,7 +57,6 @@ from _common import (
     RESULTS,
     load_robot,
     machine_info,
-    measure,
     print_table,
     random_state,
     result_stem,
@@ -165,11 +164,11 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
     if method == "id_torchcmtm":
         return functools.partial(torchcmtm.inverse_dynamics, model, q, qd, qdd)
     if method in ("compiled", "compiled_default"):   # per chunk: dynamo would unroll a loop
-        tuned = method == "compiled" and q.device.type == "cpu"
         fn = compiled_cache.setdefault((id(model), method), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),
-            dynamic=False, options=torchcmtm.COMPILE_OPTIONS_CPU if tuned else None))
+            dynamic=False,
+            options=torchcmtm.compile_options(q.device) if method == "compiled" else None))
         n = q.shape[0]
         chunk = n if q.device.type != "cpu" else min(n, chunk)
         if n % chunk:
@@ -230,19 +229,61 @@ def first_call(fn, device) -> float:
     return time.perf_counter() - t0
 
 
-def time_point(fn, batch: int, budget_s: float, device) -> dict:
-    """Per-call and per-sample seconds: median of repeats within about ``budget_s``."""
-    first = first_call(fn, device)
-    if first > budget_s / 2:                          # one more call is the single timing
-        t = first_call(fn, device)
-        r = {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
-    else:
-        repeats = int(min(7, max(3, budget_s / max(first, 1e-9) / 2)))
-        r = measure(fn, repeats=repeats, min_time=min(0.2, budget_s / 20), device=device)
-    return {"first_call_s": first, "per_call_s": r["median_s"], "per_call_min_s": r["min_s"],
-            "per_sample_us": r["median_s"] / batch * 1e6,
-            "per_sample_min_us": r["min_s"] / batch * 1e6, "repeats": r["repeats"],
-            "number": r["number"]}
+def time_points(fns: dict, batch: int, budget_s: float, device) -> dict:
+    """Per-call and per-sample seconds of each callable of ``fns``, their repeats interleaved.
+
+    Each callable is called once (``first_call_s``).  One whose call takes more than
+    ``budget_s / 2`` is timed by one more call.  The others are timed in rounds: in each
+    round every callable runs ``number`` calls in a row (chosen so that one repeat lasts
+    about ``min(0.2, budget_s / 20)`` s, like :func:`_common.measure`), for 3 to 7 repeats
+    within about ``budget_s``; cycling through the callables round by round lets a slow
+    phase of a shared machine hit all of them alike, so that same-run ratios are steadier.
+    Median and min over the repeats.  A callable that raises gets the message
+    ``"failed: ..."`` instead of its timings.
+    """
+    sync = synchronizer(device)
+    out: dict = {}
+    first: dict = {}
+    for k, fn in fns.items():
+        try:
+            first[k] = first_call(fn, device)
+        except Exception as e:
+            out[k] = f"failed: {type(e).__name__}: {str(e)[:300]}"
+    for k in [k for k in first if first[k] > budget_s / 2]:   # one more call is the timing
+        t = first_call(fns[k], device)
+        out[k] = {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
+    fast = [k for k in first if k not in out]
+    min_time = min(0.2, budget_s / 20)
+    number = {k: max(1, min(10_000, math.ceil(min_time / max(first[k], 1e-9)))) for k in fast}
+    repeats = {k: int(min(7, max(3, budget_s / max(first[k], 1e-9) / 2))) for k in fast}
+    times: dict = {k: [] for k in fast}
+    for r in range(max(repeats.values(), default=0)):
+        for k in fast:
+            if r >= repeats[k] or k in out:
+                continue
+            try:
+                sync()
+                t0 = time.perf_counter()
+                for _ in range(number[k]):
+                    fns[k]()
+                sync()
+            except Exception as e:
+                out[k] = f"failed: {type(e).__name__}: {str(e)[:300]}"
+                continue
+            times[k].append((time.perf_counter() - t0) / number[k])
+    for k in fast:
+        if k not in out:
+            ts = sorted(times[k])
+            n = len(ts)
+            med = ts[n // 2] if n % 2 else 0.5 * (ts[n // 2 - 1] + ts[n // 2])
+            out[k] = {"median_s": med, "min_s": ts[0], "repeats": n, "number": number[k]}
+    for k, r in out.items():
+        if isinstance(r, dict):
+            out[k] = {"first_call_s": first[k], "per_call_s": r["median_s"],
+                      "per_call_min_s": r["min_s"], "per_sample_us": r["median_s"] / batch * 1e6,
+                      "per_sample_min_us": r["min_s"] / batch * 1e6, "repeats": r["repeats"],
+                      "number": r["number"]}
+    return out
 
 
 def run_timings(args, device) -> list[dict]:
@@ -268,6 +309,7 @@ def run_timings(args, device) -> list[dict]:
                 if dname == "float64":
                     methods += [("pinocchio", None), ("id_pinocchio", None)]
                 methods.append(("adam", None))
+                here, fns = [], {}
                 for method, chunk in methods:
                     row = {"robot": robot, "nv": model.nv, "dtype": dname, "batch": B,
                            "method": method, "device": str(device),
@@ -296,14 +338,22 @@ def run_timings(args, device) -> list[dict]:
                                 row["compile_s"] = first_call(fn, device)
                                 row["max_abs_diff"] = compiled_difference(fn, model, q, qd,
                                                                           qdd)
-                            row.update(time_point(fn, B, args.budget, device))
+                            fns[len(here)] = fn
                         except Exception as e:  # a failing method is a result too
                             status = f"failed: {type(e).__name__}: {str(e)[:300]}"
                     row["status"] = status
+                    here.append(row)
+                for i, t in time_points(fns, B, args.budget, device).items():
+                    if isinstance(t, str):
+                        here[i]["status"] = t
+                    else:
+                        here[i].update(t)
+                for row in here:
+                    method, status = row["method"], row["status"]
                     if status == "ok" and method in ("jacfwd", "jacrev"):
                         func_ps[method] = row["per_sample_us"]    # latest batch's cost
                     rows.append(row)
-                    label = method if chunk is None else f"{method}/{chunk}"
+                    label = method if "chunk" not in row else f"{method}/{row['chunk']}"
                     if status == "ok":
                         print(f"{robot:14s} {dname:8s} B={B:5d} {label:13s} "
                               f"{row['per_sample_us']:12.2f} us/sample", flush=True)
@@ -407,7 +457,7 @@ def profile(robot: str, batches, device, threads: int) -> Path:
     for B in batches:
         q, qd, qdd = random_state(model, (B,), seed=B)
         fn = functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
-        t = time_point(fn, B, 10.0, device)
+        t = time_points({"fn": fn}, B, 10.0, device)["fn"]
         n = max(1, min(50, math.ceil(0.5 / t["per_call_s"])))
         with tprofile(activities=acts) as prof:
             for _ in range(n):
@@ -515,7 +565,7 @@ def main() -> None:
                          "batches; default 256 1024)")
     ap.add_argument("--compile-default", action="store_true",
                     help="with --compile, also time inductor's default options on CPUs "
-                         "(compiled_default; compiled uses torchcmtm.COMPILE_OPTIONS_CPU)")
+                         "(compiled_default; compiled uses torchcmtm.compile_options)")
     ap.add_argument("--func-all", action="store_true",
                     help=f"run both torch.func variants in every dtype above batch "
                          f"{FUNC_FULL_MAX}")
@@ -557,8 +607,9 @@ def main() -> None:
     meta = machine_info(device)
     meta.update(threads_requested=args.threads, threads=threads, robots=args.robots,
                 batches=args.batches, dtypes=args.dtypes, budget_s=args.budget,
-                what="seconds per sample = median seconds per call / batch; the full torque "
-                     "Jacobian (dq, dqd, dqdd blocks) or the torques alone",
+                what="seconds per sample = median seconds per call / batch, the repeats of "
+                     "all methods at one (robot, dtype, batch) interleaved round by round; the "
+                     "full torque Jacobian (dq, dqd, dqdd blocks) or the torques alone",
                 torch_func_coordinates="tangent: q + T(q) dtheta (T = I for 1-DoF joints, "
                                        "blkdiag(R, J_r^-1) for the free root), qd, qdd",
                 pinocchio_note="computeRNEADerivatives / rnea per sample in a Python loop, "
@@ -572,7 +623,7 @@ def main() -> None:
         print(f"wrote {write_results(result_stem('throughput_memory', threads), mem, meta)}")
         return
     if args.compile:
-        meta["compile_options_cpu"] = torchcmtm.COMPILE_OPTIONS_CPU
+        meta["compile_options"] = torchcmtm.compile_options(device)
     meta["agreement_max_abs_diff"] = {r: check_agreement(r, device) for r in args.robots}
     rows = run_timings(args, device)
     mem = [] if args.no_memory else run_memory(args, device)

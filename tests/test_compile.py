@@ -81,10 +81,10 @@ def test_compiled_cross_products_equal_the_operators(name):
     assert rel_err(compiled(a, b), want) < 1e-15
 
 
-@pytest.mark.parametrize("options", [None, tc.COMPILE_OPTIONS_CPU], ids=["default", "cpu"])
+@pytest.mark.parametrize("options", [None, tc.compile_options("cpu")], ids=["default", "cpu"])
 def test_inductor_code_equals_eager(problem, options):
-    """Inductor's generated C++ (its default options, and ``COMPILE_OPTIONS_CPU``) gives the
-    eager torque Jacobian."""
+    """Inductor's generated C++ (its default options, and ``compile_options("cpu")``) gives
+    the eager torque Jacobian."""
     model, (q, qd, qdd, _) = problem
     torch._dynamo.reset()
     fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True, options=options)

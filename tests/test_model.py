@@ -359,6 +359,20 @@ def test_index_tables_of_a_branched_tree():
     assert model.K_full.shape == (6 * L, model.nv)
 
 
+def test_per_dof_takes_each_dofs_link():
+    tree, _ = _mixed_model(floating=True)
+    chain = rb.torch_model("ur5")
+    for model in (tree, chain):
+        x = torch.randn(2, model.n_links, 5, dtype=torch.float64)
+        got = model.per_dof(x, -2)
+        assert got.shape == (2, model.nv, 5)
+        for r in range(model.nv):
+            assert torch.equal(got[:, r], x[:, int(model.dof_link[r])])
+    assert tree.nv > tree.n_links
+    x = torch.randn(chain.n_links, 3, dtype=torch.float64)
+    assert chain.per_dof(x, -2) is x                  # one DoF per link: no copy
+
+
 # --- builder errors ---------------------------------------------------------------------------
 
 

@@ -23,6 +23,9 @@ from torchcmtm.spatial import (
     cross_motion_T,
     force_cross,
     inertia_matrix,
+    inertia_matrix_from_params,
+    inertia_params,
+    inertia_transform,
     matrix_to_quat,
     motion_cross,
     quat_to_rotvec,
@@ -168,6 +171,21 @@ def test_inertia_matrix_equals_pinocchio():
     for k in range(4):
         ref = pin.Inertia(float(ms[k]), cs[k].numpy(), Ics[k].numpy()).matrix()
         close(M[k], torch.from_numpy(ref), 1e-15)
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+def test_inertia_transform_equals_pinocchio_se3_action(batch):
+    """The origin-form inertia seen from the parent frame is Pinocchio's ``se3Action``."""
+    R, p = pose(batch, seed=3)
+    m = torch.rand(batch, generator=gen(4), dtype=F64) + 0.2
+    c = randn(*batch, 3, seed=5)
+    Bm = randn(*batch, 3, 3, seed=6)
+    Ic = Bm @ Bm.mT + 0.1 * EYE3
+    got = inertia_matrix_from_params(*inertia_transform(R, p, *inertia_params(m, c, Ic)))
+    for k in np.ndindex(*batch):
+        ref = pin.Inertia(float(m[k]), c[k].numpy(), Ic[k].numpy()).se3Action(
+            pin.SE3(R[k].numpy(), p[k].numpy())).matrix()
+        close(got[k], torch.from_numpy(ref), 1e-14)
 
 
 def test_D_matrix_is_the_variation_of_the_rigid_body_equation():

@@ -1,6 +1,6 @@
 """torchcmtm: batched kinematics, inverse dynamics and their analytical Jacobians (CMTM)."""
 
-from ._batching import COMPILE_OPTIONS_CPU
+from ._batching import compile_options
 from ._checks import check_finite
 from .centroidal import (
     Centroidal,
@@ -53,7 +53,6 @@ from .simulation import (
 )
 
 __all__ = [
-    "COMPILE_OPTIONS_CPU",
     "Model",
     "ModelBuilder",
     "JointType",
@@ -75,6 +74,7 @@ __all__ = [
     "coordinate_jet",
     "velocity_from_qdot",
     "check_finite",
+    "compile_options",
     "ModelModule",
     "InverseDynamics",
     "InverseDynamicsFunction",

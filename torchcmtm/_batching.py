@@ -22,11 +22,28 @@ from .model import _PARAM_DIMS
 _CHUNK_ELEMENTS = 2**18
 _MIN_CHUNK = 128
 
-# ``torch.compile(..., options=COMPILE_OPTIONS_CPU)`` for this library's functions on CPUs:
-# inductor vectorises the innermost dimension, here mostly a 3-, 6- or 9-wide block, and its
-# default width (16 doubles per vector on AVX-512) leaves most lanes idle; with 128-bit
-# vectors the compiled torque Jacobian is faster (bench/throughput.py --compile-default)
-COMPILE_OPTIONS_CPU = {"cpp.simdlen": 128}
+def compile_options(device: torch.device | str = "cpu") -> dict[str, object]:
+    """Inductor options for ``torch.compile(..., options=compile_options(device))`` of this
+    library's functions.
+
+    On CPUs: 128-bit vectors (``cpp.simdlen``), because inductor vectorises the innermost
+    dimension, here mostly a 3-, 6- or 9-wide block, and its default width (16 doubles per
+    vector on AVX-512) leaves most lanes idle; and, where this torch has the option,
+    floating-point contraction into fused multiply-adds
+    (``cpp.enable_floating_point_contract_flag``; results then differ from eager in the last
+    bits).  Both make the compiled torque Jacobian faster (bench/throughput.py
+    --compile-default).  On other devices: no options (inductor's defaults).
+    """
+    if torch.device(device).type != "cpu":
+        return {}
+    from torch._inductor import config
+
+    options: dict[str, object] = {"cpp.simdlen": 128}
+    contract = getattr(config.cpp, "enable_floating_point_contract_flag", None)
+    if contract is not None:              # "off" / "on" / "fast"; a bool in older torch
+        options["cpp.enable_floating_point_contract_flag"] = (
+            "fast" if isinstance(contract, str) else True)
+    return options
 
 
 def under_func_transform() -> bool:

@@ -150,7 +150,7 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     m = Mtot[..., 0, 0]
     c = torch.stack((Mtot[..., 5, 1], Mtot[..., 3, 2], Mtot[..., 4, 0]), dim=-1) / m[..., None]
     a = world_axes(model, kin.R, kin.p)
-    A_O = (Mh[..., model.dof_link, :, :] @ a[..., None])[..., 0].mT         # (*B, 6, nv)
+    A_O = (model.per_dof(Mh, -3) @ a[..., None])[..., 0].mT                 # (*B, 6, nv)
     h_O = hh.index_select(-2, roots).sum(-2)
     hdot_O = Fh.index_select(-2, roots).sum(-2)
     hg = _shift(c, h_O[..., None])[..., 0]
@@ -228,14 +228,15 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     _check_coords(coords)
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     P = _parts(model, q, qd, qdd, derivatives=True)
-    cen, dl, a = P.centroidal, model.dof_link, P.a
-    par = torch.tensor([model.parents[j] for j in dl.tolist()], dtype=torch.long,
-                       device=model.device)
+    cen, a = P.centroidal, P.a
+    L = model.n_links                                                # a root's parent: row L
+    par = torch.tensor([L if model.parents[j] < 0 else model.parents[j]
+                        for j in model.dof_link.tolist()], dtype=torch.long, device=model.device)
     zero6 = torch.zeros_like(P.nu[..., :1, :])
-    nu_p = torch.cat((P.nu, zero6), -2)[..., par, :]                 # index -1 -> zero row
-    alpha_p = torch.cat((P.alpha, zero6), -2)[..., par, :]
-    Mh, Gh = P.Mh[..., dl, :, :], P.Gh[..., dl, :, :]
-    hh, Fh, nu_j = P.hh[..., dl, :], P.Fh[..., dl, :], P.nu[..., dl, :]
+    nu_p = torch.cat((P.nu, zero6), -2).index_select(-2, par)        # the parents', zero at roots
+    alpha_p = torch.cat((P.alpha, zero6), -2).index_select(-2, par)
+    Mh, Gh = model.per_dof(P.Mh, -3), model.per_dof(P.Gh, -3)
+    hh, Fh, nu_j = (model.per_dof(x, -2) for x in (P.hh, P.Fh, P.nu))
 
     def mul(Mat, x):
         return (Mat @ x[..., None])[..., 0]

@@ -99,7 +99,7 @@ class Jacobian(NamedTuple):
 
 def _dof_motion(model: Model, wm: WorldMotion) -> tuple[Tensor, ...]:
     """The world axes and, of each DoF's link, ``nu, sigma, alpha, varsigma`` (*B, nv, 6)."""
-    return (wm.a,) + tuple(x.index_select(-2, model.dof_link)
+    return (wm.a,) + tuple(model.per_dof(x, -2)
                            for x in (wm.nu, wm.sigma, wm.alpha, wm.varsigma))
 
 
@@ -202,9 +202,11 @@ def _force_blocks(x: Tensor) -> Tensor:
     return H.view(x.shape[:-1] + (6, 9))
 
 
-def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | None = None,
-               f_ext: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-    """Composite blocks ``H^_j = [G^_r, 2 M^_j]`` of eqs. (97)-(98) and joint wrenches, world.
+def _composite_sums(model: Model, R: Tensor, p: Tensor, nu: Tensor,
+                    alpha: Tensor | None = None, f_ext: Tensor | None = None) -> Tensor:
+    """Subtree sums of the link quantities of :func:`_link_quantities`, (*B, L, 28 or 34):
+    the composite blocks ``H^_j = [G^_r, 2 M^_j]`` of eqs. (97)-(98) are
+    :func:`_force_blocks` of them and, with ``alpha``, the last 6 are the joint wrenches.
 
     In the world frame the recursion is a subtree sum: ``M^^w_j = sum_{k in C^(j)} M^w_k``
     and ``D^^w_j = -[mu^_j .] - sum_{k in C^(j)} [nu_k .]^T M^w_k - sum_{k in C(j)} M^^w_k
@@ -216,10 +218,17 @@ def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | N
     applied to the subtree sums of the link quantities, one level-by-level pass.
 
     With the world accelerations ``alpha`` the same pass sums the link wrenches into the
-    joint wrenches of eq. (38) in the world frame, ``A_j^{-T} f_j^{p(j)}`` (*B, L, 6);
-    otherwise the second result is None.  Returns H (*B, L, 6, 9).
+    joint wrenches of eq. (38) in the world frame, ``A_j^{-T} f_j^{p(j)}``.
     """
-    x = subtree_sum(model, _link_quantities(model, R, p, nu, alpha, f_ext), -2)
+    return subtree_sum(model, _link_quantities(model, R, p, nu, alpha, f_ext), -2)
+
+
+def _composite(model: Model, R: Tensor, p: Tensor, nu: Tensor, alpha: Tensor | None = None,
+               f_ext: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """Composite blocks ``H^_j`` (*B, L, 6, 9) of eqs. (97)-(98) and, with ``alpha``, the
+    world joint wrenches (*B, L, 6) (otherwise None), world frame (:func:`_composite_sums`).
+    """
+    x = _composite_sums(model, R, p, nu, alpha, f_ext)
     return _force_blocks(x), (None if alpha is None else x[..., 28:])
 
 
@@ -587,9 +596,8 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
     blocks = _pair_blocks(model, sel, H, _flat_columns(C))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
-    dl = model.dof_link
-    Psi = _flat_columns(_descendant_columns(wm.a, C, H.index_select(-3, dl),
-                                            f_joint.index_select(-2, dl)))
+    Psi = _flat_columns(_descendant_columns(wm.a, C, model.per_dof(H, -3),
+                                            model.per_dof(f_joint, -2)))
     Psi = Psi.unsqueeze(-3)
     blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
     jac = _split(_to_local_wrench(wm, sel, blocks))
@@ -597,11 +605,12 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 def _torque_factors(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, f_ext):
-    """World axes ``a (*B, nv, 6)``, column blocks ``C (*B, nv, 9, 3)``, composite blocks
-    ``H (*B, L, 6, 9)`` and world joint wrenches ``f (*B, L, 6)`` of one state."""
+    """World axes ``a (*B, nv, 6)``, column blocks ``C (*B, nv, 9, 3)`` and the composite
+    sums ``x (*B, L, 34)`` of :func:`_composite_sums` (blocks ``H^`` and joint wrenches) of
+    one state."""
     wm = world_motion(model, q, qd, qdd, base_acc)
-    H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
-    return wm.a, _force_columns(model, wm), H, f_joint
+    return wm.a, _force_columns(model, wm), _composite_sums(model, wm.R, wm.p, wm.nu,
+                                                            wm.alpha, f_ext)
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
@@ -658,10 +667,10 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     n_r = model.nv if r is None else r.numel()
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
-        a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
-        dl = model.dof_link
-        H = H.index_select(-3, dl)                             # per DoF, (*B, nv, 6, 9)
-        Psi = _descendant_columns(a, C, H, f_joint.index_select(-2, dl))
+        a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        x = model.per_dof(x, -2)                               # per DoF, (*B, nv, 34)
+        H = _force_blocks(x)                                   # (*B, nv, 6, 9)
+        Psi = _descendant_columns(a, C, H, x[..., 28:])
         ell, a_r = (a[..., None, :] @ H)[..., 0, :], a                      # (*B, nv, 9)
         if r is not None:                                      # the rows', (*B, n_r, ...)
             ell, a_r = ell.index_select(-2, r), a.index_select(-2, r)
@@ -716,15 +725,16 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     dl = model.dof_link
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
-        a, C, H, f_joint = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        H, f_joint = _force_blocks(x), x[..., 28:]
         shape = torch.broadcast_shapes(a.shape[:-2], grad.shape[:-1])
         wa = (grad[..., None] * a).expand(shape + (model.nv, 6))
         b = wa if model.nv == model.n_links else \
             wa.new_zeros(shape + (model.n_links, 6)).index_add(-2, dl, wa)
         lam = subtree_sum(model, (b[..., None, :] @ H)[..., 0, :], -2)           # (*B, L, 9)
         gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
-        u = (lam + (gam[..., None, :] @ H)[..., 0, :]).index_select(-2, dl)      # (*B, nv, 9)
-        z = force_cross_vec(f_joint, gam).index_select(-2, dl)                   # (*B, nv, 6)
+        u = model.per_dof(lam + (gam[..., None, :] @ H)[..., 0, :], -2)          # (*B, nv, 9)
+        z = model.per_dof(force_cross_vec(f_joint, gam), -2)                     # (*B, nv, 6)
         out = (u[..., None, :] @ C)[..., 0, :]                                   # (*B, nv, 3)
         out = torch.cat((out[..., :1] + (z * a).sum(-1, keepdim=True), out[..., 1:]), dim=-1)
         out = out.mT.flatten(-2)

@@ -153,8 +153,7 @@ def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
     world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block.
     R (*B, L, 3, 3), p (*B, L, 3): the world link poses."""
-    dl = model.dof_link
-    return A_vec(R.index_select(-3, dl), p.index_select(-2, dl), model.K_dof)
+    return A_vec(model.per_dof(R, -3), model.per_dof(p, -2), model.K_dof)
 
 
 def link_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:

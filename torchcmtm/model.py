@@ -281,6 +281,12 @@ class Model:
         """Link inertias about the link origins, ``(m, m c, Ibar)`` (*Bm, L, ...), local."""
         return inertia_params(self.mass, self.com, self.inertia)
 
+    def per_dof(self, x: Tensor, dim: int) -> Tensor:
+        """Per-link values ``x`` (size L along ``dim``) taken at each DoF's link (size nv):
+        ``x.index_select(dim, dof_link)``, or ``x`` itself (not a copy) when every link has
+        one DoF, so that ``dof_link`` is the identity."""
+        return x if self.nv == self.n_links else x.index_select(dim, self.dof_link)
+
     def joint_index(self, name: str) -> int:
         """Index (model order) of the moving joint ``name``."""
         try:

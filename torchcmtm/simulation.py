@@ -58,9 +58,9 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc)."""
     m, h, Ibar = world_inertias(model, kin)
     packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
-    dl = model.dof_link
-    mh, hh = packed[..., dl, 0], packed[..., dl, 1:4]
-    Ih = packed[..., dl, 4:].unflatten(-1, (3, 3))
+    packed = model.per_dof(packed, -2)
+    mh, hh = packed[..., 0], packed[..., 1:4]
+    Ih = packed[..., 4:].unflatten(-1, (3, 3))
     a = world_axes(model, kin.R, kin.p)
     F = inertia_apply(mh, hh, Ih, a)                                 # M^^w_{link(r)} a_r
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c

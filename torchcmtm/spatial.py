@@ -186,11 +186,16 @@ def inertia_transform(R: Tensor, p: Tensor, m: Tensor, h: Tensor, Ibar: Tensor
     """Origin-form inertia of a body seen from the parent frame, ``A^{-T} M A^{-1}``.
 
     ``(R, p)`` is the body frame in the parent frame.  Returns ``(m, m p + R h,
-    R Ibar R^T - m [p x]^2 - [p x][h' x] - [h' x][p x])`` with ``h' = R h`` (parallel axes).
+    R Ibar R^T - m [p x]^2 - [p x][h' x] - [h' x][p x])`` with ``h' = R h`` (parallel axes),
+    the last three terms formed by ``[a x][b x] = b a^T - (a . b) E``: ``- m p p^T - p h'^T
+    - h' p^T + (m |p|^2 + 2 p . h') E``.
     """
     hr = rot(R, h)
-    P, H = skew(p), skew(hr)
-    I = mm(mm(R, Ibar), R.mT) - m[..., None, None] * mm(P, P) - mm(P, H) - mm(H, P)
+    ph = p[..., :, None] * hr[..., None, :]
+    d = m[..., None] * (p * p).sum(-1, keepdim=True) + 2 * (p * hr).sum(-1, keepdim=True)
+    E = torch.eye(3, dtype=p.dtype, device=p.device)
+    I = (mm(mm(R, Ibar), R.mT) - m[..., None, None] * (p[..., :, None] * p[..., None, :])
+         - ph - ph.mT + d[..., None] * E)
     return m, m[..., None] * p + hr, I
 
 
