@@ -251,20 +251,45 @@ def _descendant_columns(a: Tensor, C: Tensor, H: Tensor, f_world: Tensor) -> Ten
     ``Psi = G^_k rho2 + 2 M^_k rho3 - [f^w_k .] a = H^_k C - [f^w_k .] a`` (the last term for
     d theta only), with the world axes ``a`` (*B, nv, 6), the columns ``C`` of
     :func:`_force_columns`, and per DoF the composite block ``H`` (*B, nv, 6, 9) and world
-    joint wrench ``f_world`` (*B, nv, 6) of its link.  Eager: a batched product of the 6x9
-    and 9x3 blocks; under ``torch.compile`` the 9-term sums on DoF-last views (the layout of
-    :func:`_stack_columns`), which inductor fuses into one pass instead of an external
-    batched matmul over every DoF.
+    joint wrench ``f_world`` (*B, nv, 6) of its link: a batched product of the 6x9 and 9x3
+    blocks.
     """
-    if torch.compiler.is_compiling():
-        Ht, Ct = H.movedim(-3, -1), C.movedim(-3, -1)        # (*B, 6, 9, nv), (*B, 9, 3, nv)
-        P = Ht[..., :, 0, None, :] * Ct[..., None, 0, :, :]
-        for k in range(1, 9):
-            P = torch.addcmul(P, Ht[..., :, k, None, :], Ct[..., None, k, :, :])
-        P0 = P[..., 0, :] - force_cross_vec(f_world, a).mT
-        return torch.stack((P0, P[..., 1, :], P[..., 2, :]), dim=-2).movedim(-1, -3)
     Psi = (H @ C).unbind(-1)
     return _stack_columns((Psi[0] - force_cross_vec(f_world, a), Psi[1], Psi[2]))
+
+
+def _force_products(a: Tensor, C: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """Row factors ``ell = a^T H^`` (*B, nv, 9) and descendant columns ``Psi`` (*B, nv, 6, 3)
+    of every DoF (:func:`_descendant_columns`) from its link's composite sums ``x`` (*B, nv,
+    34) of :func:`_composite_sums`.
+
+    Eager: ``H^`` from :func:`_force_blocks` and batched products.  Under ``torch.compile``
+    the products are written with the structure of ``H = [G_r, 2 M]`` (:func:`_link_quantities`)
+    instead, about a tenth of the flops and no ``H`` in memory: ``a^T M = (M a)^T``,
+    ``a^T G_r = [2 mu_lin x a_lin + mu_ang x a_ang - (T + T^T) a_ang + 2 tr(T) a_ang]^T`` and,
+    for a column ``c = [c_r; c_m]`` (3 + 6) of ``C``, ``H c = [-2 mu_lin x c_r; -mu_ang x c_r -
+    (T + T^T) c_r + 2 tr(T) c_r] + 2 M c_m``.
+    """
+    if not torch.compiler.is_compiling():
+        H = _force_blocks(x)
+        return (a[..., None, :] @ H)[..., 0, :], _descendant_columns(a, C, H, x[..., 28:])
+    m, h, Ibar = x[..., 0], x[..., 1:4], x[..., 4:13].unflatten(-1, (3, 3))
+    mu_l, mu_a, T = x[..., 13:16], x[..., 16:19], x[..., 19:28].unflatten(-1, (3, 3))
+    S = T + T.mT
+    trT = T[..., 0, 0] + T[..., 1, 1] + T[..., 2, 2]
+    a_l, a_a = a[..., :3], a[..., 3:]
+    ell = torch.cat((2 * cross(mu_l, a_l) + cross(mu_a, a_a) - rot(S, a_a)
+                     + 2 * trT[..., None] * a_a, 2 * inertia_apply(m, h, Ibar, a)), dim=-1)
+    cols = C.mT                                                     # (*B, nv, 3, 9)
+    c_r, c_m = cols[..., :3], cols[..., 3:]
+    lin = -2 * cross(mu_l[..., None, :], c_r)
+    ang = (-cross(mu_a[..., None, :], c_r) - rot(S[..., None, :, :], c_r)
+           + 2 * trT[..., None, None] * c_r)
+    Psi = torch.cat((lin, ang), -1) + 2 * inertia_apply(m[..., None], h[..., None, :],
+                                                        Ibar[..., None, :, :], c_m)
+    fa = force_cross_vec(x[..., 28:], a)
+    Psi = torch.cat((Psi[..., :1, :] - fa[..., None, :], Psi[..., 1:, :]), -2)  # (*B, nv, 3, 6)
+    return ell, _stack_columns(Psi.unbind(-2))
 
 
 def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
@@ -668,10 +693,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
-        x = model.per_dof(x, -2)                               # per DoF, (*B, nv, 34)
-        H = _force_blocks(x)                                   # (*B, nv, 6, 9)
-        Psi = _descendant_columns(a, C, H, x[..., 28:])
-        ell, a_r = (a[..., None, :] @ H)[..., 0, :], a                      # (*B, nv, 9)
+        ell, Psi = _force_products(a, C, model.per_dof(x, -2))  # per DoF
+        a_r = a
         if r is not None:                                      # the rows', (*B, n_r, ...)
             ell, a_r = ell.index_select(-2, r), a.index_select(-2, r)
         jac = _split(_pair_products(ell, a_r, C, Psi, anc, desc, out))
