@@ -91,3 +91,15 @@ def test_inductor_code_equals_eager(problem, options):
     for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
             model, q, qd, qdd, None), strict=True):
         assert rel_err(got, want) < 1e-13
+
+
+def test_compile_options_are_inductor_settings_of_this_torch():
+    import torch._inductor.config as inductor_config
+
+    cpu = tc.compile_options("cpu")
+    assert cpu["cpp.simdlen"] == 128
+    for key in cpu:                                   # each names an existing inductor option
+        section, name = key.split(".")
+        assert hasattr(getattr(inductor_config, section), name), key
+    assert tc.compile_options(torch.device("meta")) == {}
+    assert tc.compile_options("cuda") == {}
