@@ -359,7 +359,7 @@ def test_index_tables_of_a_branched_tree():
     assert model.K_full.shape == (6 * L, model.nv)
 
 
-def test_per_dof_takes_each_dofs_link():
+def test_per_dof_takes_each_dofs_link_and_link_sums_add_them():
     tree, _ = _mixed_model(floating=True)
     chain = rb.torch_model("ur5")
     for model in (tree, chain):
@@ -368,9 +368,16 @@ def test_per_dof_takes_each_dofs_link():
         assert got.shape == (2, model.nv, 5)
         for r in range(model.nv):
             assert torch.equal(got[:, r], x[:, int(model.dof_link[r])])
+        y = torch.randn(2, model.nv, 5, dtype=torch.float64)
+        sums = model.link_sums(y, -2)                 # the adjoint: sums over each link's DoFs
+        assert sums.shape == x.shape
+        for j in range(model.n_links):
+            want = y[:, model.dof_link == j].sum(1)
+            assert torch.allclose(sums[:, j], want, rtol=0, atol=1e-15)
     assert tree.nv > tree.n_links
     x = torch.randn(chain.n_links, 3, dtype=torch.float64)
     assert chain.per_dof(x, -2) is x                  # one DoF per link: no copy
+    assert chain.link_sums(x, -2) is x
 
 
 # --- builder errors ---------------------------------------------------------------------------

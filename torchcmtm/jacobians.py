@@ -196,7 +196,8 @@ def _link_quantities(model: Model, R: Tensor, p: Tensor, nu: Tensor,
 def _force_blocks(x: Tensor) -> Tensor:
     """``H = [G_r, 2 M]`` (*, 6, 9) from quantities (*, 28+) of :func:`_link_quantities`:
     one matrix product of all rows with the (28, 54) map (under ``torch.compile`` too, where
-    it is faster than the entries written out)."""
+    it is faster than the entries written out; :func:`_force_products` avoids forming ``H``
+    altogether there)."""
     x = x[..., :28]
     H = x.reshape(-1, 28) @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)
     return H.view(x.shape[:-1] + (6, 9))
@@ -694,10 +695,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         ell, Psi = _force_products(a, C, model.per_dof(x, -2))  # per DoF
-        a_r = a
-        if r is not None:                                      # the rows', (*B, n_r, ...)
-            ell, a_r = ell.index_select(-2, r), a.index_select(-2, r)
-        jac = _split(_pair_products(ell, a_r, C, Psi, anc, desc, out))
+        ell_r, a_r = (ell, a) if r is None else (ell.index_select(-2, r), a.index_select(-2, r))
+        jac = _split(_pair_products(ell_r, a_r, C, Psi, anc, desc, out))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
@@ -745,15 +744,13 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     grad = as_vector("grad", grad, model, model.nv)
     batch = torch.broadcast_shapes(batch, grad.shape[:-1])
-    dl = model.dof_link
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         H, f_joint = _force_blocks(x), x[..., 28:]
         shape = torch.broadcast_shapes(a.shape[:-2], grad.shape[:-1])
         wa = (grad[..., None] * a).expand(shape + (model.nv, 6))
-        b = wa if model.nv == model.n_links else \
-            wa.new_zeros(shape + (model.n_links, 6)).index_add(-2, dl, wa)
+        b = model.link_sums(wa, -2)                                              # (*B, L, 6)
         lam = subtree_sum(model, (b[..., None, :] @ H)[..., 0, :], -2)           # (*B, L, 9)
         gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
         u = model.per_dof(lam + (gam[..., None, :] @ H)[..., 0, :], -2)          # (*B, nv, 9)

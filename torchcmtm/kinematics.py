@@ -246,10 +246,7 @@ def world_motion(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Ten
     R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
     a = world_axes(model, R, p)
     rates = a[..., None, :] * torch.stack(torch.broadcast_tensors(qd, qdd), dim=-1)[..., None]
-    rates = rates.expand(batch + rates.shape[-3:])                     # (*B, nv, 2, 6)
-    if model.nv != model.n_links:                                      # multi-DoF joints
-        rates = rates.new_zeros(batch + (model.n_links, 2, 6)).index_add(-3, model.dof_link,
-                                                                          rates)
+    rates = model.link_sums(rates.expand(batch + rates.shape[-3:]), -3)  # (*B, L, 2, 6)
     sigma, varsigma = rates.unbind(-2)
     nu = ancestor_sum(model, sigma, -2, inclusive=True)
     alpha = ancestor_sum(model, varsigma + cross_motion(nu, sigma), -2, inclusive=True)

@@ -287,6 +287,15 @@ class Model:
         one DoF, so that ``dof_link`` is the identity."""
         return x if self.nv == self.n_links else x.index_select(dim, self.dof_link)
 
+    def link_sums(self, x: Tensor, dim: int) -> Tensor:
+        """Per-DoF values ``x`` (size nv along ``dim``) summed over each link's DoFs (size L),
+        the adjoint of :meth:`per_dof`; ``x`` itself when every link has one DoF."""
+        if self.nv == self.n_links:
+            return x
+        shape = list(x.shape)
+        shape[dim] = self.n_links
+        return x.new_zeros(shape).index_add(dim, self.dof_link, x)
+
     def joint_index(self, name: str) -> int:
         """Index (model order) of the moving joint ``name``."""
         try:
