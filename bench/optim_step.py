@@ -14,18 +14,21 @@ B-spline of 24 bases 0.1 s apart (2 s, resting at both ends), sampled at 2001 in
   with ``analytical_grad=False``).
 
 Both runs start from the same parameters in the same process; the script reports time per
-cost evaluation (forward + backward) and per L-BFGS iteration (strong-Wolfe line search), and
-checks that the two gradients agree.  ``python bench/optim_step.py [--quick]`` writes
+cost evaluation (forward + backward; median of 15 repeats, the two methods' repeats
+interleaved round by round) and per L-BFGS iteration (strong-Wolfe line search, one run
+each), and checks that the two gradients agree.  ``python bench/optim_step.py [--quick]`` writes
 ``bench/results/optim_step{,_quick}.{csv,json,png}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import statistics
 import time
 
 import torch
-from _common import machine_info, measure, print_table, result_stem, save_results, set_threads
+from _common import machine_info, print_table, result_stem, save_results, set_threads
 
 import torchcmtm
 from torchcmtm.layers import inverse_dynamics_ad
@@ -76,31 +79,51 @@ def make_problem(n_samples: int, analytical: bool):
     return traj, cost
 
 
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median and min seconds per call of each callable of ``fns``: after one untimed call
+    of each, ``repeats`` rounds in which every callable is timed once in turn, so that a
+    slow phase of a shared machine hits all of them alike."""
+    for fn in fns.values():
+        fn()
+    times: dict = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: {"median_s": statistics.median(v), "min_s": min(v)} for k, v in times.items()}
+
+
 def run(n_samples: int, lbfgs_iters: int, repeats: int) -> tuple[list[dict], dict]:
-    rows, grads = [], {}
-    for name, analytical in (("analytical", True), ("autograd", False)):
-        traj, cost = make_problem(n_samples, analytical)
+    problems = {name: make_problem(n_samples, analytical)
+                for name, analytical in (("analytical", True), ("autograd", False))}
 
-        def fwd_bwd(traj=traj, cost=cost):
-            traj.zero_grad()
-            loss = cost()
-            loss.backward()
-            return loss
+    def fwd_bwd(traj, cost):
+        traj.zero_grad()
+        loss = cost()
+        loss.backward()
+        return loss
 
-        fwd_bwd()
+    grads, fns = {}, {}
+    for name, (traj, cost) in problems.items():
+        fwd_bwd(traj, cost)
         grads[name] = traj.z.grad.clone()
-        t_eval = measure(fwd_bwd, repeats=repeats, min_time=0.0)
-        t_fwd = measure(lambda cost=cost: cost().detach(), repeats=repeats, min_time=0.0)
+        fns[(name, "eval")] = functools.partial(fwd_bwd, traj, cost)
+        fns[(name, "forward")] = lambda cost=cost: cost().detach()
+    t = interleaved(fns, repeats)
+    rows = []
+    for name, (traj, cost) in problems.items():
         opt = torch.optim.LBFGS(traj.parameters(), lr=1.0, max_iter=lbfgs_iters,
                                 max_eval=4 * lbfgs_iters, tolerance_grad=0.0,
                                 tolerance_change=0.0, history_size=10,
                                 line_search_fn="strong_wolfe")
         loss0 = float(cost().detach())
         t0 = time.perf_counter()
-        opt.step(fwd_bwd)
+        opt.step(functools.partial(fwd_bwd, traj, cost))
         wall = time.perf_counter() - t0
         state = opt.state[traj.z]
         n_iter, n_eval = state["n_iter"], state["func_evals"]
+        t_eval, t_fwd = t[(name, "eval")], t[(name, "forward")]
         rows.append({"backward": name, "samples": n_samples,
                      "eval_s": t_eval["median_s"], "eval_min_s": t_eval["min_s"],
                      "forward_only_s": t_fwd["median_s"],
@@ -142,12 +165,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=2001)
     ap.add_argument("--iters", type=int, default=10, help="L-BFGS iterations (10)")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="3 iterations, 3 repeats")
+    ap.add_argument("--quick", action="store_true", help="3 iterations, 5 repeats")
     args = ap.parse_args()
     if args.quick:
-        args.iters, args.repeats = 3, 3
+        args.iters, args.repeats = 3, 5
     threads = set_threads(args.threads)
     meta = machine_info()
     meta.update(threads=threads, dtype="float64", samples=args.samples,

@@ -21,7 +21,12 @@ ones) this times, per sample, at several batch sizes and dtypes:
   the analytical method's coordinates, checked against them), ``qd`` and ``qdd``;
 * ``pinocchio``: ``pin.computeRNEADerivatives`` in a Python loop over the samples, copying
   ``dtau_dq``, ``dtau_dv`` and ``M`` into preallocated arrays (float64 only, always CPU);
-* ``adam``: adam-robotics' PyTorch backend, if installed (it is not here: skipped);
+* ``adam``: adam-robotics' PyTorch backend (``pip install "adam-robotics[pytorch]"``, an
+  optional extra; the rows say ``skipped`` without it): ``vmap(jacrev)`` of its floating-base
+  dynamics ``tau = M(q) [a_base; qdd] + h(q, nu)`` (``KinDynComputationsBatch``, body-fixed
+  velocities, the same tangent perturbation as ``jacrev``; fixed-base robots as a base at rest
+  at the origin, joint rows), checked against the analytical Jacobian; a robot whose URDF
+  adam cannot build gets its error as status;
 
 and inverse dynamics alone (``id_torchcmtm`` vs ``id_pinocchio``, ``pin.rnea`` in a loop).
 Peak memory: each method runs in a fresh subprocess on CPU; for each batch the peak resident
@@ -55,11 +60,13 @@ import numpy as np
 import torch
 from _common import (
     RESULTS,
+    ROBOT_FILES,
     load_robot,
     machine_info,
     print_table,
     random_state,
     result_stem,
+    robots_dir,
     save_results,
     set_threads,
     synchronizer,
@@ -99,11 +106,15 @@ def tangent_map(model: torchcmtm.Model, q: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def func_jacobian(model, kind: str):
-    """``(q, qd, qdd, T) -> (dq, dqd, dqdd)`` by ``vmap(jacfwd | jacrev)`` of the torques."""
+def func_jacobian(model, kind: str, tau_fn=None):
+    """``(q, qd, qdd, T) -> (dq, dqd, dqdd)`` by ``vmap(jacfwd | jacrev)`` of the torques
+    ``tau_fn(q, qd, qdd)`` of one sample (default: torchcmtm's ``inverse_dynamics``)."""
+    if tau_fn is None:
+        def tau_fn(q, qd, qdd):
+            return torchcmtm.inverse_dynamics(model, q, qd, qdd).tau
 
     def tau(dth, qd, qdd, q, T):
-        return torchcmtm.inverse_dynamics(model, q + T @ dth, qd, qdd).tau
+        return tau_fn(q + T @ dth, qd, qdd)
 
     jac = {"jacfwd": torch.func.jacfwd, "jacrev": torch.func.jacrev}[kind]
     f = torch.func.vmap(jac(tau, argnums=(0, 1, 2)))
@@ -112,6 +123,39 @@ def func_jacobian(model, kind: str):
         return f(torch.zeros_like(qd), qd, qdd, q, T)
 
     return run
+
+
+class AdamTorques:
+    """Joint torques of one sample by adam-robotics' PyTorch backend, in torchcmtm's state
+    layout: ``M(q) [a_base; qdd] + h(q, nu)`` of its floating-base model with body-fixed
+    base velocities (Pinocchio's free-flyer ``v``, ``a``); a fixed-base robot is a base at
+    rest at the origin and only the joint rows are returned."""
+
+    def __init__(self, robot: str, pm, model):
+        from adam import Representations
+        from adam.pytorch import KinDynComputationsBatch
+
+        rel, self.floating = ROBOT_FILES[robot]
+        joints = [pm.names[i] for i in range(1, pm.njoints) if pm.joints[i].nv == 1]
+        gravity = torch.tensor((*torchcmtm.dynamics.GRAVITY, 0.0, 0.0, 0.0), dtype=model.dtype)
+        self.kd = KinDynComputationsBatch(str(robots_dir() / rel), joints, device=model.device,
+                                          dtype=model.dtype, gravity=gravity.to(model.device))
+        self.kd.set_frame_velocity_representation(Representations.BODY_FIXED_REPRESENTATION)
+
+    def __call__(self, q, qd, qdd):
+        q, qd, qdd = q[None], qd[None], qdd[None]                       # adam wants a batch
+        if self.floating:
+            R, p = so3_exp(q[:, 3:6]), q[:, :3]
+            H = torch.cat((torch.cat((R, p[..., None]), -1),
+                           torch.eye(4, dtype=q.dtype, device=q.device)[None, 3:]), -2)
+            nu, s, sd, acc = qd[:, :6], q[:, 6:], qd[:, 6:], qdd
+        else:
+            H = torch.eye(4, dtype=q.dtype, device=q.device)[None]
+            nu = torch.zeros(1, 6, dtype=q.dtype, device=q.device)
+            s, sd, acc = q, qd, torch.cat((nu, qdd), -1)
+        tau = (self.kd.mass_matrix(H, s) @ acc[..., None])[..., 0] + self.kd.bias_force(
+            H, s, nu, sd).reshape(acc.shape)
+        return (tau if self.floating else tau[:, 6:])[0]
 
 
 class PinLoop:
@@ -150,15 +194,15 @@ def adam_status() -> str | None:
     try:
         import adam.pytorch  # noqa: F401
     except ImportError as e:
-        return (f"skipped: adam-robotics not installed ({e.msg}); PyPI has 0.5.0, whose "
-                "requirements add casadi, scipy, urdfdom-py and (pytorch extra) jax/jaxlib")
+        return (f"skipped: adam-robotics not installed ({e.msg}); "
+                'pip install "adam-robotics[pytorch]" adds it')
     return None
 
 
 def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
-                  chunk: int = 256):
+                  chunk: int = 256, robot: str | None = None):
     """A zero-argument callable running one method on the whole batch (``compiled``: in
-    calls on ``chunk`` samples on CPUs)."""
+    calls on ``chunk`` samples on CPUs; ``adam`` needs the ``robot`` name for its URDF)."""
     if method == "analytical":
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
@@ -177,6 +221,9 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
                         for i in range(0, n, chunk)]
     if method in ("jacfwd", "jacrev"):
         return functools.partial(func_jacobian(model, method), q, qd, qdd, tangent_map(model, q))
+    if method == "adam":
+        fn = func_jacobian(model, "jacrev", AdamTorques(robot, pm, model))
+        return functools.partial(fn, q, qd, qdd, tangent_map(model, q))
     if method == "pinocchio":
         return PinLoop(pm, model, q, qd, qdd).jacobian
     if method == "id_pinocchio":
@@ -201,6 +248,12 @@ def check_agreement(robot: str, device) -> dict:
     for kind in ("jacfwd", "jacrev"):
         fj = func_jacobian(model, kind)(q, qd, qdd, tangent_map(model, q))
         out[kind] = max(float((a.cpu() - b).abs().max()) for a, b in zip(fj, ref))
+    if adam_status() is None:
+        try:
+            aj = make_callable("adam", model, pm, q, qd, qdd, {}, robot=robot)()
+            out["adam"] = max(float((a.cpu() - b).abs().max()) for a, b in zip(aj, ref))
+        except Exception as e:   # adam cannot build every robot
+            out["adam"] = f"failed: {type(e).__name__}: {str(e)[:300]}"
     tau = torchcmtm.inverse_dynamics(model, q, qd, qdd).tau.cpu()
     out["id_pinocchio"] = float((torch.from_numpy(pl.rnea()) - tau).abs().max())
     out["jacobian_scale"] = max(float(x.abs().max()) for x in ref)
@@ -319,7 +372,7 @@ def run_timings(args, device) -> list[dict]:
                         row["chunk"] = chunk
                     status = "ok"
                     if method == "adam":
-                        status = adam or "not implemented"
+                        status = adam or "ok"
                     elif method in ("jacfwd", "jacrev"):
                         faster = min(func_ps, key=func_ps.get) if func_ps else None
                         est = func_ps.get(method, 0.0) * B * 1e-6
@@ -333,7 +386,7 @@ def run_timings(args, device) -> list[dict]:
                     if status == "ok":
                         try:
                             fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache,
-                                               chunk or B)
+                                               chunk or B, robot=robot)
                             if method.startswith("compiled"):   # compile, time warm calls
                                 row["compile_s"] = first_call(fn, device)
                                 row["max_abs_diff"] = compiled_difference(fn, model, q, qd,

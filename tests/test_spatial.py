@@ -407,7 +407,11 @@ def test_so3_log_vs_pinocchio_and_round_trip():
     R = so3_exp(q)
     close(so3_log(R), q, 1e-14)
     for k in range(30):
-        close(so3_log(R[k]), torch.from_numpy(np.array(pin.log3(R[k].numpy()))), 1e-13)
+        # near pi the log is ill-conditioned: pin.log3 of the same R is off q by up to ~5e-13
+        # here (exp(q) = R to 4e-16), ours by 4e-16, so Pinocchio only bounds the agreement
+        ref = torch.from_numpy(np.array(pin.log3(R[k].numpy())))
+        close(so3_log(R[k]), ref, 1e-12)
+        assert (so3_log(R[k]) - q[k]).abs().max() <= (ref - q[k]).abs().max() + 1e-15
 
 
 @pytest.mark.parametrize("gap", [1e-6, 1e-9, 1e-12, 0.0])

@@ -67,6 +67,7 @@ from .spatial import (
     apply_A_T,
     cross,
     cross_motion_T,
+    force_cross,
     force_cross_vec,
     inertia_apply,
     inertia_transform,
@@ -408,12 +409,92 @@ def _with_columns(X: Tensor, idx: Tensor, new: Tensor) -> Tensor:
     return X.expand(shape + X.shape[-1:]).index_copy(-1, idx, new.expand(shape + new.shape[-1:]))
 
 
-class _JetGroup(CoordinateJet):
-    """The jet map of the joints of one type, blockwise: the fields of :class:`CoordinateJet`
-    with ``dofs (n, k)`` their DoF indices, ``J, W1, W2, W3 (*B, n, k, k)`` the blocks and
-    ``qdot, qddot (*B, n, k)``."""
+class _JetGroup(NamedTuple):
+    """The jet of the joints of one multi-DoF type along the motion (ERRATA sec. 6).
 
-    __slots__ = ()
+    ``dofs (n, k)``: their DoF indices; ``J, Jd, Jdd (*B, n, k, k)``: the tangent map
+    ``d theta = J dq`` and its first two time derivatives; ``psi, psid (*B, n, k)``: the
+    joint velocity ``J qdot`` and its rate ``J qddot + Jd qdot``; ``qdot, qddot (*B, n,
+    k)``: the coordinate rates.  ``Jdd`` is None where it was not asked for.
+    """
+
+    dofs: Tensor
+    J: Tensor
+    Jd: Tensor
+    Jdd: Tensor | None
+    psi: Tensor
+    psid: Tensor
+    qdot: Tensor
+    qddot: Tensor
+
+
+def _rate_jets(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor, second: bool = True
+               ) -> list[_JetGroup]:
+    """One :class:`_JetGroup` per multi-DoF joint type from the coordinate rates.
+
+    A spherical joint has ``J = J_r(q)`` (one :func:`~torchcmtm.spatial.so3_right_jacobian_jet`
+    along ``(qdot, qddot)``); a free joint ``q = [p; r]`` has ``J = blkdiag(R^T, J_r(r))``
+    with ``d/dt R^T = -[w x] R^T``.  q (*B, nq), qdot, qddot (*B, nv), one batch shape;
+    ``second=False`` leaves ``Jdd`` out.
+    """
+    groups = []
+    for t in (JointType.SPHERICAL, JointType.FREE):
+        if t not in model.type_dofs:
+            continue
+        idx = model.type_dofs[t]                                       # (n, k)
+        qi, qdi, qddi = q[..., idx], qdot[..., idx], qddot[..., idx]    # (*B, n, k)
+        r, rd, rdd = qi[..., -3:], qdi[..., -3:], qddi[..., -3:]
+        Jr, Jrd, Jrdd = so3_right_jacobian_jet(r, rd, rdd if second else None)
+        w = rot(Jr, rd)
+        wd = rot(Jr, rdd) + rot(Jrd, rd)
+        if t == JointType.SPHERICAL:
+            groups.append(_JetGroup(idx, Jr, Jrd, Jrdd, w, wd, qdi, qddi))
+            continue
+        Rt = so3_exp(r).mT
+        vl = rot(Rt, qdi[..., :3])
+        vld = rot(Rt, qddi[..., :3]) - cross(w, vl)
+        W, Wd = skew(w), skew(wd)
+        WRt = W @ Rt
+        Jdd = None if Jrdd is None else _blkdiag2(W @ WRt - Wd @ Rt, Jrdd)
+        groups.append(_JetGroup(idx, _blkdiag2(Rt, Jr), _blkdiag2(-WRt, Jrd), Jdd,
+                                torch.cat((vl, w), -1), torch.cat((vld, wd), -1), qdi, qddi))
+    return groups
+
+
+def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGroup]:
+    """:func:`_rate_jets` of the library's state (qd = psi, qdd = psidot): the coordinate
+    rates ``qdot = J^{-1} psi``, ``qddot = J^{-1} (psidot - Jd qdot)`` recovered first."""
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
+    q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
+    qdot, qddot = qd, qdd
+    for t in (JointType.SPHERICAL, JointType.FREE):
+        if t not in model.type_dofs:
+            continue
+        idx = model.type_dofs[t]                                     # (n, k)
+        qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
+        r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
+        Jinv = so3_right_jacobian_inv(r)
+        rd = rot(Jinv, w)
+        _, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
+        rdd = rot(Jinv, wd - rot(Jrd, rd))
+        if t == JointType.FREE:
+            R = so3_exp(r)
+            pd = rot(R, psi[..., :3])
+            pdd = rot(R, cross(w, psi[..., :3]) + psid[..., :3])
+            rd, rdd = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
+        flat = idx.flatten()
+        qdot = _with_columns(qdot, flat, rd.flatten(-2))
+        qddot = _with_columns(qddot, flat, rdd.flatten(-2))
+    return _rate_jets(model, q, qdot, qddot)
+
+
+def _jet_weights(grp: _JetGroup) -> tuple[Tensor, Tensor, Tensor]:
+    """``W1, W2, W3`` of :class:`CoordinateJet` for one group, with ``[psi .]`` the 3D cross
+    ``[w x]`` (spherical) or the 6D motion cross (free)."""
+    op = skew if grp.psi.shape[-1] == 3 else motion_cross
+    Vs, Vsd = op(grp.psi), op(grp.psid)
+    VsJ = Vs @ grp.J
+    return grp.Jd + VsJ, grp.Jdd + Vsd @ grp.J + Vs @ grp.Jd, 2 * grp.Jd + VsJ
 
 
 def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> CoordinateJet | None:
@@ -428,44 +509,11 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     groups = _jet_groups(model, q, qd, qdd)
     if not groups:
         return None
-    dense = (_block_diag([getattr(g, f) for g in groups]) for f in ("J", "W1", "W2", "W3"))
+    weights = [(g.J, *_jet_weights(g)) for g in groups]
+    dense = (_block_diag([w[i] for w in weights]) for i in range(4))
     return CoordinateJet(torch.cat([g.dofs.flatten() for g in groups]), *dense,
                          torch.cat([g.qdot.flatten(-2) for g in groups], -1),
                          torch.cat([g.qddot.flatten(-2) for g in groups], -1))
-
-
-def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGroup]:
-    """:func:`coordinate_jet` as one :class:`_JetGroup` per multi-DoF joint type."""
-    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
-    q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
-    groups = []
-    for t in (JointType.SPHERICAL, JointType.FREE):
-        if t not in model.type_dofs:
-            continue
-        idx = model.type_dofs[t]                                     # (n, k)
-        qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
-        r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
-        Jinv = so3_right_jacobian_inv(r)
-        rd = rot(Jinv, w)
-        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
-        rdd = rot(Jinv, wd - rot(Jrd, rd))
-        _, _, Jrdd = so3_right_jacobian_jet(r, rd, rdd)
-        if t == JointType.SPHERICAL:
-            Jq, Jqd, Jqdd = Jr, Jrd, Jrdd
-            Vs, Vsd = skew(w), skew(wd)
-            qdi, qddi = rd, rdd
-        else:
-            Rt = so3_exp(r).mT
-            W, Wd = skew(w), skew(wd)
-            Jq, Jqd = _blkdiag2(Rt, Jr), _blkdiag2(-W @ Rt, Jrd)
-            Jqdd = _blkdiag2(-Wd @ Rt + W @ W @ Rt, Jrdd)
-            Vs, Vsd = motion_cross(psi), motion_cross(psid)
-            pd = (Rt.mT @ psi[..., :3, None])[..., 0]
-            pdd = (Rt.mT @ ((W @ psi[..., :3, None])[..., 0] + psid[..., :3])[..., None])[..., 0]
-            qdi, qddi = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
-        groups.append(_JetGroup(idx, Jq, Jqd + Vs @ Jq, Jqdd + Vsd @ Jq + Vs @ Jqd,
-                                2 * Jqd + Vs @ Jq, qdi, qddi))
-    return groups
 
 
 def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> Tensor:
@@ -518,23 +566,16 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
     q, qdot, qddot, _ = as_state(model, q, qdot, qddot)
     batch = torch.broadcast_shapes(q.shape[:-1], qdot.shape[:-1], qddot.shape[:-1])
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
+    return _velocities(qdot, qddot, _rate_jets(model, q, qdot, qddot, second=False))
+
+
+def _velocities(qdot: Tensor, qddot: Tensor, groups: list[_JetGroup]) -> tuple[Tensor, Tensor]:
+    """``(psi, psidot)`` (*B, nv): the rates with each group's DoFs replaced by its own."""
     qd, qdd = qdot, qddot
-    for t in (JointType.SPHERICAL, JointType.FREE):       # all joints of a type at once
-        if t not in model.type_dofs:
-            continue
-        idx = model.type_dofs[t]                                     # (n, k)
-        qi, qdi, qddi = q[..., idx], qdot[..., idx], qddot[..., idx]  # (*B, n, k)
-        r, rd, rdd = qi[..., -3:], qdi[..., -3:], qddi[..., -3:]
-        Jr, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
-        w = rot(Jr, rd)
-        wd = rot(Jr, rdd) + rot(Jrd, rd)
-        if t == JointType.FREE:
-            Rt = so3_exp(r).mT
-            vl = rot(Rt, qdi[..., :3])
-            vld = rot(Rt, qddi[..., :3]) - cross(w, vl)
-            w, wd = torch.cat((vl, w), -1), torch.cat((vld, wd), -1)
-        flat = idx.flatten()
-        qd, qdd = _with_columns(qd, flat, w.flatten(-2)), _with_columns(qdd, flat, wd.flatten(-2))
+    for grp in groups:
+        flat = grp.dofs.flatten()
+        qd = _with_columns(qd, flat, grp.psi.flatten(-2))
+        qdd = _with_columns(qdd, flat, grp.psid.flatten(-2))
     return qd, qdd
 
 
@@ -717,6 +758,33 @@ def _needs_grad(model: Model, *inputs) -> bool:
     return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
 
 
+def _vjp_weights(u: Tensor, nu: Tensor, sigma: Tensor, delta: Tensor, z: Tensor) -> Tensor:
+    """Per-link weights ``W_k`` (*B, L, 6, 3) with ``u_k . C_c + z_k . a_c [theta column] =
+    a_c^T W_k`` for every column c of link k, so that the column blocks ``C`` of
+    :func:`_force_columns` are never formed.
+
+    ``C_c`` is bilinear in the world axis ``a = a_c`` and the link's ``nu, sigma`` and
+    ``delta = alpha - varsigma`` (:func:`~torchcmtm.cmtm.joint_variation_blocks`).  With
+    ``u = [u_1 (3, meets the angular half of rho2); u_2 (6, meets rho3)]``, ``P = [0;
+    u_1]`` and ``y^T [x .] a = ([y .] x) . a`` (``[x .]^T y = [y .] x``, eq. 16 as corrected;
+    :func:`~torchcmtm.spatial.force_cross_vec`), writing ``y_x = [u_2 .] x`` for ``x = nu,
+    sigma, delta``, the three columns (d theta, d psi, d psidot) of ``W`` are
+
+        w_psi    = P + y_nu - y_sigma / 2
+        w_theta  = [(P + y_nu / 2) .] nu - [w_psi .] sigma + y_delta / 2 + z
+        w_psidot = u_2 / 2.
+
+    u (*B, L, 9), z (*B, L, 6) and the twists (*B, L, 6), world frame.
+    """
+    u1, u2 = u[..., :3], u[..., 3:]
+    P = torch.cat((torch.zeros_like(u1), u1), dim=-1)
+    y_nu, y_sigma, y_delta = (force_cross(u2) @ torch.stack((nu, sigma, delta), -1)).unbind(-1)
+    w_psi = P + y_nu - 0.5 * y_sigma
+    w_theta = (force_cross_vec(P + 0.5 * y_nu, nu) - force_cross_vec(w_psi, sigma)
+               + 0.5 * y_delta + z)
+    return torch.stack((w_theta, w_psi, 0.5 * u2), dim=-1)
+
+
 def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, grad: Tensor,
                coords: str = "tangent", gravity=GRAVITY, f_ext: Tensor | None = None,
                chunk_size: int | None = -1) -> Jacobian:
@@ -729,9 +797,10 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     ``Lambda_k . C_c + Gamma_k . Psi_c`` with ``Lambda_k = sum_{j in C^(k)} H_j^T b_j`` (a
     subtree sum) and ``Gamma_k = sum_{j in P(k)} b_j`` (a sum over the strict ancestors),
     both one level-by-level pass.  As ``Psi_c = H_k C_c - [f_k .] a_c`` (theta column
-    only for the last term) and ``[f .]^T = -[f .]``, that is ``(Lambda_k + H_k^T
-    Gamma_k) . C_c + ([f_k .] Gamma_k) . a_c``: per link, then one 9-term product per
-    column.
+    only for the last term) and ``[f .]^T = -[f .]``, that is ``u_k . C_c + z_k . a_c``
+    with ``u_k = Lambda_k + H_k^T Gamma_k`` and ``z_k = [f_k .] Gamma_k``, all per link;
+    :func:`_vjp_weights` turns them into a 6x3 matrix per link, and each DoF's three entries
+    are its world axis times its link's matrix.
 
     Args:
         grad: (*B, nv) weights of the torque rows.  Other arguments as
@@ -746,19 +815,18 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     batch = torch.broadcast_shapes(batch, grad.shape[:-1])
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
-        a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
+        wm = world_motion(model, q, qd, qdd, base_acc)
+        x = _composite_sums(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
         H, f_joint = _force_blocks(x), x[..., 28:]
-        shape = torch.broadcast_shapes(a.shape[:-2], grad.shape[:-1])
-        wa = (grad[..., None] * a).expand(shape + (model.nv, 6))
-        b = model.link_sums(wa, -2)                                              # (*B, L, 6)
-        lam = subtree_sum(model, (b[..., None, :] @ H)[..., 0, :], -2)           # (*B, L, 9)
+        shape = torch.broadcast_shapes(wm.a.shape[:-2], grad.shape[:-1])
+        b = model.link_sums((grad[..., None] * wm.a).expand(shape + (model.nv, 6)), -2)
         gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
-        u = model.per_dof(lam + (gam[..., None, :] @ H)[..., 0, :], -2)          # (*B, nv, 9)
-        z = model.per_dof(force_cross_vec(f_joint, gam), -2)                     # (*B, nv, 6)
-        out = (u[..., None, :] @ C)[..., 0, :]                                   # (*B, nv, 3)
-        out = torch.cat((out[..., :1] + (z * a).sum(-1, keepdim=True), out[..., 1:]), dim=-1)
-        out = out.mT.flatten(-2)
-        vjp = _split(out)
+        bH = torch.stack((b, gam), dim=-2) @ H                                   # (*B, L, 2, 9)
+        u = subtree_sum(model, bH[..., 0, :], -2) + bH[..., 1, :]                # (*B, L, 9)
+        W = _vjp_weights(u, wm.nu, wm.sigma, wm.alpha - wm.varsigma,
+                         force_cross_vec(f_joint, gam))                          # (*B, L, 6, 3)
+        out = (wm.a[..., None, :] @ model.per_dof(W, -3))[..., 0, :]             # (*B, nv, 3)
+        vjp = _split(out.mT.flatten(-2))
         if coords == "q":
             vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))
         return vjp
@@ -767,17 +835,34 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
                             f_ext, chunk_size)
 
 
+def _row_cross(v: Tensor, psi: Tensor) -> Tensor:
+    """Rows ``v^T [psi .]``: ``v x w`` for 3-vectors (``v^T [w x] = (v x w)^T``), else the
+    6D ``[v .] psi`` (``[psi .]^T v = [v .] psi``, eq. 16 as corrected).  v (*, k), psi (*, k)."""
+    return cross(v, psi) if psi.shape[-1] == 3 else force_cross_vec(v, psi)
+
+
 def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
     """Row vectors ``g^T [T_theta, T_psi, T_psidot]`` chained through the jet map, joint by
-    joint (its blocks; the dense block-diagonal form is never built)."""
+    joint, without its ``W`` blocks: with ``v^T W1 = v^T Jd + (v^T [psi .]) J`` and so on
+    (:class:`CoordinateJet`), and ``c = g_psi + g_psidot^T [psi .]``,
+
+        g_q     = (g_theta + g_psi^T [psi .] + g_psidot^T [psidot .]) J + c Jd + g_psidot Jdd
+        g_qdot  = c J + 2 g_psidot Jd
+        g_qddot = g_psidot J.
+    """
     out = list(vjp)
     for grp in groups:
         idx = grp.dofs.flatten()
-        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.dofs.shape)[..., None, :]
-                       for x in vjp)                                    # (*B, n, 1, k)
-        new = ((vt @ grp.J + vp @ grp.W1 + vpd @ grp.W2),
-               (vp @ grp.J + vpd @ grp.W3), vpd @ grp.J)
-        out = [_with_columns(full, idx, x[..., 0, :].flatten(-2)) for full, x in zip(out, new)]
+        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.dofs.shape)
+                       for x in vjp)                                    # (*B, n, k)
+        c = vp + _row_cross(vpd, grp.psi)
+        a0 = vt + _row_cross(vp, grp.psi) + _row_cross(vpd, grp.psid)
+        by_J = torch.stack((a0, c, vpd), -2) @ grp.J                    # (*B, n, 3, k)
+        by_Jd = torch.stack((c, 2 * vpd), -2) @ grp.Jd                  # (*B, n, 2, k)
+        by_Jdd = (vpd[..., None, :] @ grp.Jdd)[..., 0, :]
+        new = (by_J[..., 0, :] + by_Jd[..., 0, :] + by_Jdd, by_J[..., 1, :] + by_Jd[..., 1, :],
+               by_J[..., 2, :])
+        out = [_with_columns(full, idx, x.flatten(-2)) for full, x in zip(out, new)]
     return Jacobian(*out)
 
 

@@ -26,7 +26,10 @@ from .dynamics import GRAVITY, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
+    _rate_jets,
     _theta_columns_to_q,
+    _velocities,
+    _vjp_to_q_coords,
     joint_wrench_jacobian,
     torque_jacobian,
     torque_vjp,
@@ -172,13 +175,18 @@ def _state_vjp(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
     """``g^T d tau / d(q, qd, qdd)`` w.r.t. the input tensors, O(N) (:func:`torque_vjp`).
 
     As :func:`_state_jacobian`, the tangent ``d theta`` part is chained to the
-    rotation-vector entries of q.
+    rotation-vector entries of q.  With coords "q" the jet of the coordinate rates (one
+    evaluation, :func:`~torchcmtm.jacobians._rate_jets`) gives the joint velocities and
+    chains the tangent product (:func:`~torchcmtm.jacobians._vjp_to_q_coords`).
     """
-    psi, psid = (qd, qdd) if coords == "tangent" else velocity_from_qdot(model, q, qd, qdd)
-    vjp = list(torque_vjp(model, q, psi, psid, g, coords, gravity=gravity, f_ext=f_ext))
     if coords == "tangent":
+        vjp = list(torque_vjp(model, q, qd, qdd, g, gravity=gravity, f_ext=f_ext))
         vjp[0] = _theta_columns_to_q(model, q, vjp[0])
-    return vjp
+        return vjp
+    groups = _rate_jets(model, q, qd, qdd)
+    psi, psid = _velocities(qd, qdd, groups)
+    return list(_vjp_to_q_coords(torque_vjp(model, q, psi, psid, g, gravity=gravity,
+                                            f_ext=f_ext), groups))
 
 
 class InverseDynamicsFunction(torch.autograd.Function):

@@ -310,16 +310,28 @@ def force_cross_vec(f: Tensor, u: Tensor) -> Tensor:
 # --- SO(3) exponential and right Jacobian with small-angle series ---------------------------
 
 
-def _series(s: Tensor, first: int, deriv: int) -> Tensor:
-    """``d^deriv/ds^deriv  sum_k (-1)^k s^k / (2k + first)!`` by Horner's rule."""
-    coeffs = []
+def _series_coefficients(deriv: int) -> Tensor:
+    """(terms, 3) Horner coefficients, highest power first, of ``d^deriv/ds^deriv sum_k
+    (-1)^k s^k / (2k + first)!`` for ``first = 1, 2, 3`` (columns)."""
+    rows = []
     for k in range(deriv, _SERIES_TERMS):
-        c = (-1) ** k / math.factorial(2 * k + first)
-        c *= math.prod(range(k - deriv + 1, k + 1))
-        coeffs.append(c)
-    out = torch.full_like(s, coeffs[-1])
-    for c in reversed(coeffs[:-1]):
-        out = out * s + c
+        scale = math.prod(range(k - deriv + 1, k + 1))
+        rows.append([(-1) ** k / math.factorial(2 * k + first) * scale for first in (1, 2, 3)])
+    return torch.tensor(rows[::-1], dtype=torch.float64)
+
+
+_SERIES = {f"_SERIES_{d}": _series_coefficients(d) for d in range(3)}
+_SERIES["_SERIES_ORDERS"] = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+
+
+def _series(s: Tensor, deriv: int) -> Tensor:
+    """The three series of :func:`_series_coefficients` at s (*,) by Horner's rule, all at
+    once: (3, *)."""
+    C = _constant(f"_SERIES_{deriv}", s, _SERIES)[..., None]            # (terms, 3, 1)
+    C = C.reshape(C.shape[:2] + (1,) * s.ndim)
+    out = C[0].expand((3,) + s.shape)
+    for c in C[1:]:
+        out = torch.addcmul(c, out, s)
     return out
 
 
@@ -330,35 +342,37 @@ def so3_coefficients(s: Tensor, deriv: int = 0) -> tuple[Tensor, Tensor, Tensor]
     ``alpha = sin(t)/t``, ``a = (1 - cos t)/t^2``, ``b = (t - sin t)/t^3``, ``t = sqrt(s)``.
     Small ``s`` uses the Taylor series; the discarded branch only ever sees a safe input, so
     no NaN reaches values or gradients (also at exactly ``s = 0``).
+
+    The three functions are ``f_n = g_n / t^n`` (n = 1, 2, 3; ``g = (sin t, 1 - cos t,
+    t - sin t)``), evaluated side by side along a leading axis: ``f_n' = g_n' / t^n -
+    n g_n / t^(n+1)``, ``f_n'' = g_n'' / t^n - 2 n g_n' / t^(n+1) + n (n+1) g_n / t^(n+2)``,
+    chained to s by ``d/ds = d/dt / (2t)``.
     """
     small = s < _SERIES_THRESHOLD
     s_small = torch.where(small, s, torch.zeros_like(s))
     s_big = torch.where(small, torch.full_like(s, _SERIES_THRESHOLD), s)
     t = torch.sqrt(s_big)
     sn, cs = torch.sin(t), torch.cos(t)
-    # derivatives with respect to t of each function, then chained to s
-    f = (sn / t, (1 - cs) / t**2, (t - sn) / t**3)
+    it = 1 / t
+    powers = [torch.stack((it, it * it, it * it * it))]                  # t^-n, (3, *)
+    for _ in range(deriv):
+        powers.append(powers[-1] * it)
+    omc = 1 - cs
+    g = [torch.stack((sn, omc, t - sn))]
     if deriv >= 1:
-        f_t = (
-            cs / t - sn / t**2,
-            sn / t**2 - 2 * (1 - cs) / t**3,
-            (1 - cs) / t**3 - 3 * (t - sn) / t**4,
-        )
+        g.append(torch.stack((cs, sn, omc)))
     if deriv == 2:
-        f_tt = (
-            -sn / t - 2 * cs / t**2 + 2 * sn / t**3,
-            cs / t**2 - 4 * sn / t**3 + 6 * (1 - cs) / t**4,
-            sn / t**3 - 6 * (1 - cs) / t**4 + 12 * (t - sn) / t**5,
-        )
-    out = []
-    for i, first in enumerate((1, 2, 3)):
-        if deriv == 0:
-            big = f[i]
-        elif deriv == 1:
-            big = f_t[i] / (2 * t)
-        else:
-            big = (t * f_tt[i] - f_t[i]) / (4 * t**3)
-        out.append(torch.where(small, _series(s_small, first, deriv), big))
+        g.append(torch.stack((-sn, cs, sn)))
+    n = _constant("_SERIES_ORDERS", s, _SERIES).reshape((3,) + (1,) * s.ndim)
+    if deriv == 0:
+        big = g[0] * powers[0]
+    elif deriv == 1:
+        big = (g[1] * powers[0] - n * g[0] * powers[1]) * (0.5 * it)
+    else:
+        f_t = g[1] * powers[0] - n * g[0] * powers[1]
+        f_tt = g[2] * powers[0] - 2 * n * g[1] * powers[1] + n * (n + 1) * g[0] * powers[2]
+        big = (t * f_tt - f_t) * (0.25 * it * it * it)
+    out = torch.where(small, _series(s_small, deriv), big)
     return out[0], out[1], out[2]
 
 
