@@ -126,6 +126,30 @@ def throughput(data: dict, compiled: dict | None) -> str:
         a = per_sample(rows, robot, 4096, "id_torchcmtm")
         p = per_sample(rows, robot, 4096, "id_pinocchio")
         out.append(f"| {robot} | {fmt(a)} | {fmt(p)} | {fmt(a / p) if a and p else ''} |")
+    out += ["", adam(rows)]
+    return "\n".join(out)
+
+
+def status(rows: list[dict], robot: str, batch: int, method: str) -> str | None:
+    """The float64 status of a method at a point (None if it was not run)."""
+    for r in rows:
+        if (r["robot"], r["batch"], r["method"], r["dtype"]) == (robot, batch, method,
+                                                                  "float64"):
+            return r["status"]
+    return None
+
+
+def adam(rows: list[dict]) -> str:
+    """adam-robotics' Jacobian against the same run's eager analytical one, batch 4096."""
+    out = ["| robot | adam-robotics, vmap(jacrev) (us/sample, batch 4096) | torchcmtm eager | "
+           "adam / eager |", "|---|---|---|---|"]
+    for robot, _ in README_ROBOTS:
+        a, e = per_sample(rows, robot, 4096, "adam"), per_sample(rows, robot, 4096, "analytical")
+        if a is None:
+            why = (status(rows, robot, 4096, "adam") or "not run")[:80].replace("|", "/")
+            out.append(f"| {robot} | {why} | {fmt(e)} | |")
+        else:
+            out.append(f"| {robot} | {fmt(a)} | {fmt(e)} | {fmt(a / e) if e else ''} |")
     return "\n".join(out)
 
 

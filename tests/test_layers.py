@@ -197,12 +197,25 @@ def test_learnable_parameters_and_fext_gradients_equal_autograd():
     assert max(rel(a, b) for a, b in zip(*results)) < 1e-12
 
 
-def test_double_backward_hessian_equals_autograd():
+@pytest.mark.parametrize("coords", COORDS)
+def test_backward_from_saved_forward_state_equals_recomputed(coords):
+    """The first-order backward starts from the poses (and jet) that the forward saved; with
+    create_graph it recomputes them from the inputs, differentiably: the same numbers."""
+    x = state(TREE, (3,), seed=11, requires_grad=True)
+    layer = InverseDynamics(TREE, coords=coords)
+    g1 = torch.autograd.grad(layer(*x).square().sum(), x)
+    g2 = torch.autograd.grad(layer(*x).square().sum(), x, create_graph=True)
+    assert all(torch.equal(a, b) for a, b in zip(g1, g2))
+    assert all(b.requires_grad for b in g2) and not any(a.requires_grad for a in g1)
+
+
+@pytest.mark.parametrize("coords", COORDS)
+def test_double_backward_hessian_equals_autograd(coords):
     q, qd, qdd = state(CHAIN, seed=8)
     v = randn(CHAIN.nv)
 
     def hessian(analytical):
-        layer = InverseDynamics(CHAIN, analytical_grad=analytical)
+        layer = InverseDynamics(CHAIN, coords=coords, analytical_grad=analytical)
         H = jacrev(jacrev(lambda x: layer(x, qd, qdd).square().sum()))(q)
         x = q.clone().requires_grad_()
         g, = torch.autograd.grad(layer(x, qd, qdd).square().sum(), x, create_graph=True)

@@ -815,24 +815,29 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     batch = torch.broadcast_shapes(batch, grad.shape[:-1])
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):
-        wm = world_motion(model, q, qd, qdd, base_acc)
-        x = _composite_sums(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
-        H, f_joint = _force_blocks(x), x[..., 28:]
-        shape = torch.broadcast_shapes(wm.a.shape[:-2], grad.shape[:-1])
-        b = model.link_sums((grad[..., None] * wm.a).expand(shape + (model.nv, 6)), -2)
-        gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
-        bH = torch.stack((b, gam), dim=-2) @ H                                   # (*B, L, 2, 9)
-        u = subtree_sum(model, bH[..., 0, :], -2) + bH[..., 1, :]                # (*B, L, 9)
-        W = _vjp_weights(u, wm.nu, wm.sigma, wm.alpha - wm.varsigma,
-                         force_cross_vec(f_joint, gam))                          # (*B, L, 6, 3)
-        out = (wm.a[..., None, :] @ model.per_dof(W, -3))[..., 0, :]             # (*B, nv, 3)
-        vjp = _split(out.mT.flatten(-2))
+        vjp = _vjp_tangent(model, world_motion(model, q, qd, qdd, base_acc), f_ext, grad)
         if coords == "q":
             vjp = _vjp_to_q_coords(vjp, _jet_groups(model, q, qd, qdd))
         return vjp
 
     return _in_state_chunks(run, model, dict(q=q, qd=qd, qdd=qdd, grad=grad), batch, gravity,
                             f_ext, chunk_size)
+
+
+def _vjp_tangent(model: Model, wm: WorldMotion, f_ext: Tensor | None, grad: Tensor) -> Jacobian:
+    """:func:`torque_vjp` in tangent coordinates from the world motion of the state (its
+    derivation there); grad (*B, nv), f_ext checked or None."""
+    x = _composite_sums(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
+    H, f_joint = _force_blocks(x), x[..., 28:]
+    shape = torch.broadcast_shapes(wm.a.shape[:-2], grad.shape[:-1])
+    b = model.link_sums((grad[..., None] * wm.a).expand(shape + (model.nv, 6)), -2)
+    gam = ancestor_sum(model, b, -2)                                         # (*B, L, 6)
+    bH = torch.stack((b, gam), dim=-2) @ H                                   # (*B, L, 2, 9)
+    u = subtree_sum(model, bH[..., 0, :], -2) + bH[..., 1, :]                # (*B, L, 9)
+    W = _vjp_weights(u, wm.nu, wm.sigma, wm.alpha - wm.varsigma,
+                     force_cross_vec(f_joint, gam))                          # (*B, L, 6, 3)
+    out = (wm.a[..., None, :] @ model.per_dof(W, -3))[..., 0, :]             # (*B, nv, 3)
+    return _split(out.mT.flatten(-2))
 
 
 def _row_cross(v: Tensor, psi: Tensor) -> Tensor:

@@ -239,10 +239,17 @@ def world_motion(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Ten
     both are sums over the path from the root (:func:`ancestor_sum`), and only the pose
     chain needs transforms.  ``sigma_j = sum_r a_r psi_r`` over the joint's DoFs.
     """
-    q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    if base_acc is not None:
-        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
+    q, qd, qdd, _ = as_state(model, q, qd, qdd)
     R, p, _, _ = link_poses(model, q)
+    return world_motion_at(model, R, p, qd, qdd, base_acc)
+
+
+def world_motion_at(model: Model, R: Tensor, p: Tensor, qd: Tensor, qdd: Tensor,
+                    base_acc: Tensor | None) -> WorldMotion:
+    """:func:`world_motion` from the world poses ``R (*B, L, 3, 3)``, ``p (*B, L, 3)`` of
+    :func:`link_poses` (unchecked): the part after the pose chain."""
+    batch = torch.broadcast_shapes(R.shape[:-3], p.shape[:-2], qd.shape[:-1], qdd.shape[:-1],
+                                   *(() if base_acc is None else (base_acc.shape[:-1],)))
     R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
     a = world_axes(model, R, p)
     rates = a[..., None, :] * torch.stack(torch.broadcast_tensors(qd, qdd), dim=-1)[..., None]
@@ -313,5 +320,5 @@ def base_acceleration(model: Model, gravity) -> Tensor | None:
 
 
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms", "link_poses", "world_motion", "subtree_sum", "ancestor_sum",
-           "world_axes"]
+           "joint_transforms", "link_poses", "world_motion", "world_motion_at", "subtree_sum",
+           "ancestor_sum", "world_axes"]

@@ -22,21 +22,30 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import as_state, as_vector
-from .dynamics import GRAVITY, inverse_dynamics
+from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
+    _JetGroup,
     _rate_jets,
     _theta_columns_to_q,
     _velocities,
+    _vjp_tangent,
     _vjp_to_q_coords,
     joint_wrench_jacobian,
     torque_jacobian,
-    torque_vjp,
     velocity_from_qdot,
 )
-from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
-from .model import Frame, Model
+from .kinematics import (
+    FrameMotion,
+    Kinematics,
+    base_acceleration,
+    forward_kinematics,
+    frame_motion,
+    link_poses,
+    world_motion_at,
+)
+from .model import Frame, JointType, Model
 
 PARAMS = ("R_off", "p_off", "mass", "com", "inertia")
 _LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
@@ -170,23 +179,62 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
     return jac
 
 
-def _state_vjp(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
-               gravity: Tensor | None, f_ext: Tensor | None, g: Tensor) -> list[Tensor]:
-    """``g^T d tau / d(q, qd, qdd)`` w.r.t. the input tensors, O(N) (:func:`torque_vjp`).
+def _vjp_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor, list]:
+    """What :func:`_state_vjp` starts from: the world link poses ``R``, ``p``
+    (:func:`~torchcmtm.kinematics.link_poses`), the joint velocities ``psi``, ``psidot`` and,
+    with coords "q", the jet of the coordinate rates (one
+    :func:`~torchcmtm.jacobians._rate_jets` evaluation; ``[]`` otherwise)."""
+    R, p, _, _ = link_poses(model, q)
+    groups = _rate_jets(model, q, qd, qdd) if coords == "q" else []
+    return (R, p, *_velocities(qd, qdd, groups), groups)
+
+
+def _state_vjp(model: Model, coords: str, q: Tensor, gravity: Tensor | None,
+               f_ext: Tensor | None, g: Tensor, R: Tensor, p: Tensor, psi: Tensor,
+               psid: Tensor, groups: list) -> list[Tensor]:
+    """``g^T d tau / d(q, qd, qdd)`` w.r.t. the input tensors, O(N) (:func:`torque_vjp`),
+    from the :func:`_vjp_state` of the state.
 
     As :func:`_state_jacobian`, the tangent ``d theta`` part is chained to the
-    rotation-vector entries of q.  With coords "q" the jet of the coordinate rates (one
-    evaluation, :func:`~torchcmtm.jacobians._rate_jets`) gives the joint velocities and
-    chains the tangent product (:func:`~torchcmtm.jacobians._vjp_to_q_coords`).
+    rotation-vector entries of q; with coords "q" the jet chains the whole product
+    (:func:`~torchcmtm.jacobians._vjp_to_q_coords`).
     """
-    if coords == "tangent":
-        vjp = list(torque_vjp(model, q, qd, qdd, g, gravity=gravity, f_ext=f_ext))
-        vjp[0] = _theta_columns_to_q(model, q, vjp[0])
-        return vjp
-    groups = _rate_jets(model, q, qd, qdd)
+    wm = world_motion_at(model, R, p, psi, psid, base_acceleration(model, gravity))
+    vjp = _vjp_tangent(model, wm, check_f_ext(model, f_ext), g)
+    if coords == "q":
+        return list(_vjp_to_q_coords(vjp, groups))
+    return [_theta_columns_to_q(model, q, vjp.dq), vjp.dqd, vjp.dqdd]
+
+
+def _jet_tensors(groups: list) -> list[Tensor]:
+    """The tensors of the jet groups that :func:`_state_vjp` reads, flat (5 per group)."""
+    return [x for grp in groups for x in (grp.J, grp.Jd, grp.Jdd, grp.psi, grp.psid)]
+
+
+def _jet_from_tensors(model: Model, qdot: Tensor, qddot: Tensor, tensors: Sequence[Tensor]
+                      ) -> list:
+    """The jet groups back from :func:`_jet_tensors` (groups in the order of
+    :func:`~torchcmtm.jacobians._rate_jets`; the rates gathered from qdot, qddot)."""
+    types = [t for t in (JointType.SPHERICAL, JointType.FREE) if t in model.type_dofs]
+    groups = []
+    for i, t in enumerate(types):
+        idx = model.type_dofs[t]
+        groups.append(_JetGroup(idx, *tensors[5 * i:5 * i + 5], qdot[..., idx], qddot[..., idx]))
+    return groups
+
+
+def _torques_and_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
+                       gravity: Tensor | None, f_ext: Tensor | None) -> tuple[Tensor, ...]:
+    """``tau`` (as :func:`_outputs`) and the :func:`_vjp_state` of the state, flat: ``R,
+    p`` of the inverse dynamics' own pose chain, then with coords "q" and multi-DoF joints
+    ``psi, psidot`` and :func:`_jet_tensors` (the coordinate rates' second-order jet; its
+    first order gives ``psi``, ``psidot`` as :func:`~torchcmtm.velocity_from_qdot` does)."""
+    groups = _rate_jets(model, q, qd, qdd) if coords == "q" else []
     psi, psid = _velocities(qd, qdd, groups)
-    return list(_vjp_to_q_coords(torque_vjp(model, q, psi, psid, g, gravity=gravity,
-                                            f_ext=f_ext), groups))
+    dyn = inverse_dynamics(model, q, psi, psid, gravity, f_ext)
+    extra = (psi, psid, *_jet_tensors(groups)) if groups else ()
+    return (dyn.tau, dyn.kin.R, dyn.kin.p, *extra)
 
 
 class InverseDynamicsFunction(torch.autograd.Function):
@@ -196,13 +244,17 @@ class InverseDynamicsFunction(torch.autograd.Function):
     ``model``'s tensors in :data:`PARAMS` order, passed so that autograd sees them; use
     :func:`inverse_dynamics_ad`, which fills them in.  Backward: ``grad_x = g @ dy/dx`` for
     x in (q, qd, qdd): for torques alone the O(N) analytical vector-Jacobian product
-    (:func:`~torchcmtm.jacobians.torque_vjp`), with joint wrenches one batched Jacobian
-    evaluation (:func:`_state_jacobian`); the
+    (:func:`~torchcmtm.jacobians.torque_vjp`, :func:`_state_vjp`), with joint wrenches one
+    batched Jacobian evaluation (:func:`_state_jacobian`); the
     gradients of ``gravity``, ``f_ext`` and the model parameters, when they need one, are a
     ``torch.func.vjp`` of the forward (plain autograd, one extra forward/backward pass).
     In both coords the gradient of q is w.r.t. its entries (rotation vectors), as autograd's.
-    The forward keeps no graph; the backward is made of differentiable operations, so double
-    backward (Hessians) works.
+    The forward keeps no graph.  For torques alone it returns, after ``tau``, the link poses
+    of its pose chain and (coords "q") the jet of the coordinate rates
+    (:func:`_torques_and_state`, non-differentiable outputs that :func:`inverse_dynamics_ad`
+    drops), where the first-order backward starts; under ``create_graph`` the backward
+    recomputes them from the inputs (:func:`_vjp_state`), all differentiable operations, so
+    double backward (Hessians) works.
     Reverse mode only: forward-mode AD (``torch.func.jvp``/``jacfwd``) is not implemented.
     """
 
@@ -210,18 +262,24 @@ class InverseDynamicsFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params):
-        return _outputs(_with_params(model, params), coords, wrenches, q, qd, qdd, gravity,
-                        f_ext)
+        model = _with_params(model, params)
+        if wrenches:
+            return _outputs(model, coords, True, q, qd, qdd, gravity, f_ext)
+        return _torques_and_state(model, coords, q, qd, qdd, gravity, f_ext)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         model, coords, wrenches, *tensors = inputs
-        ctx.save_for_backward(*tensors)
-        ctx.model, ctx.coords, ctx.wrenches = model, coords, wrenches
+        state = () if wrenches else output[1:]
+        ctx.mark_non_differentiable(*state)
+        ctx.save_for_backward(*tensors, *state)
+        ctx.model, ctx.coords, ctx.wrenches, ctx.n_state = model, coords, wrenches, len(state)
 
     @staticmethod
     def backward(ctx, *grads):
-        q, qd, qdd, gravity, f_ext, *params = ctx.saved_tensors
+        saved = ctx.saved_tensors
+        n_in = len(saved) - ctx.n_state
+        q, qd, qdd, gravity, f_ext, *params = saved[:n_in]
         model, coords, wrenches = _with_params(ctx.model, params), ctx.coords, ctx.wrenches
         need = ctx.needs_input_grad[3:]
         out = [None] * len(need)
@@ -232,7 +290,13 @@ class InverseDynamicsFunction(torch.autograd.Function):
                 if need[i]:
                     out[i] = (g.unsqueeze(-2) @ J).squeeze(-2).sum_to_size(x.shape)
         elif any(need[:3]):
-            vjp = _state_vjp(model, coords, q, qd, qdd, gravity, f_ext, grads[0])
+            if torch.is_grad_enabled() or ctx.n_state == 0:   # double backward: from q, qd, qdd
+                state = _vjp_state(model, coords, q, qd, qdd)
+            else:
+                R, p, *rest = saved[n_in:]
+                state = ((R, p, *rest[:2], _jet_from_tensors(model, qd, qdd, rest[2:])) if rest
+                         else (R, p, qd, qdd, []))
+            vjp = _state_vjp(model, coords, q, gravity, f_ext, grads[0], *state)
             for i, (x, v) in enumerate(zip((q, qd, qdd), vjp)):
                 if need[i]:
                     out[i] = v.sum_to_size(x.shape)
@@ -278,8 +342,9 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     gravity = _gravity_tensor(model, gravity)
     if not analytical_grad:
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
-    return InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
-                                         gravity, f_ext, *(getattr(model, n) for n in PARAMS))
+    out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
+                                        gravity, f_ext, *(getattr(model, n) for n in PARAMS))
+    return out if return_wrenches else out[0]
 
 
 # --- modules -----------------------------------------------------------------------------------
