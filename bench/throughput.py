@@ -260,6 +260,17 @@ def check_agreement(robot: str, device) -> dict:
     return out
 
 
+def assert_agreement(agree: dict, rtol: float = 1e-12) -> None:
+    """Every method that ran computes the analytical Jacobian (torques: pin.rnea's) to
+    ``rtol`` of the Jacobian's largest entry; a method that could not run (a string) is
+    reported, not compared."""
+    for robot, diffs in agree.items():
+        scale = diffs["jacobian_scale"]
+        bad = {k: v for k, v in diffs.items()
+               if k != "jacobian_scale" and not isinstance(v, str) and v > rtol * scale}
+        assert not bad, f"{robot}: methods disagree with the analytical Jacobian: {bad}"
+
+
 def compiled_difference(fn, model, q, qd, qdd) -> float:
     """Max |difference| of the compiled Jacobian (the first chunk of ``fn``'s batch) from
     eager ``torque_jacobian``."""
@@ -677,7 +688,8 @@ def main() -> None:
         return
     if args.compile:
         meta["compile_options"] = torchcmtm.compile_options(device)
-    meta["agreement_max_abs_diff"] = {r: check_agreement(r, device) for r in args.robots}
+    meta["agreement_max_abs_diff"] = agree = {r: check_agreement(r, device) for r in args.robots}
+    assert_agreement(agree)
     rows = run_timings(args, device)
     mem = [] if args.no_memory else run_memory(args, device)
     meta["memory"] = mem
