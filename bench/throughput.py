@@ -39,8 +39,8 @@ set size is reset (``/proc/self/clear_refs``) and the result is ``VmHWM`` after 
     python bench/throughput.py --device cuda    # on a GPU machine
     python bench/throughput.py --profile talos_reduced   # torch.profiler top ops, batch 1, 4096
 
-Writes ``bench/results/throughput{,_quick}.{csv,json,png}`` (``_t1`` etc. for other thread
-counts; ``profile_<robot>_t<threads>.txt``).
+Writes ``bench/results/throughput{,_quick,_compile}{,_cuda}.{csv,json,png}`` (``_t1`` etc.
+for other thread counts; ``profile_<robot>_t<threads>.txt``).
 """
 
 from __future__ import annotations
@@ -684,7 +684,8 @@ def main() -> None:
         meta["memory_method"] = MEMORY_METHOD
         print_table(mem, ["robot", "method", "batch", "peak_MiB"],
                     title="peak memory growth (float64)")
-        print(f"wrote {write_results(result_stem('throughput_memory', threads), mem, meta)}")
+        tag = None if device.type == "cpu" else device.type
+        print(f"wrote {write_results(result_stem('throughput_memory', threads, tag), mem, meta)}")
         return
     if args.compile:
         meta["compile_options"] = torchcmtm.compile_options(device)
@@ -714,7 +715,8 @@ def main() -> None:
     print()
     print("agreement with the analytical Jacobian (max abs diff):",
           json.dumps(meta["agreement_max_abs_diff"], indent=1))
-    tag = "quick" if args.quick else "compile" if args.compile else None
+    tag = "_".join(t for t in ("quick" if args.quick else "compile" if args.compile else "",
+                               "" if device.type == "cpu" else device.type) if t) or None
     csv_path, json_path, png = save_results(result_stem("throughput", threads, tag), rows, meta,
                                             plot)
     print(f"\nwrote {csv_path}, {json_path}, {png} in {meta['wall_s']:.0f} s "
