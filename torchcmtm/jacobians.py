@@ -438,10 +438,7 @@ def _rate_jets(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor, second: boo
     ``second=False`` leaves ``Jdd`` out.
     """
     groups = []
-    for t in (JointType.SPHERICAL, JointType.FREE):
-        if t not in model.type_dofs:
-            continue
-        idx = model.type_dofs[t]                                       # (n, k)
+    for t, idx in model.rotvec_groups:                                  # idx (n, k)
         qi, qdi, qddi = q[..., idx], qdot[..., idx], qddot[..., idx]    # (*B, n, k)
         r, rd, rdd = qi[..., -3:], qdi[..., -3:], qddi[..., -3:]
         Jr, Jrd, Jrdd = so3_right_jacobian_jet(r, rd, rdd if second else None)
@@ -467,10 +464,7 @@ def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGr
     batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
     q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
     qdot, qddot = qd, qdd
-    for t in (JointType.SPHERICAL, JointType.FREE):
-        if t not in model.type_dofs:
-            continue
-        idx = model.type_dofs[t]                                     # (n, k)
+    for t, idx in model.rotvec_groups:                                  # idx (n, k)
         qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
         Jinv = so3_right_jacobian_inv(r)
@@ -524,10 +518,7 @@ def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> 
     ``X_q = X_theta J`` there; other DoFs are unchanged.  Joint by joint, with only ``J``
     computed.  q (*B, nq); X (*B, *rows, nv) with ``n_rows`` row dimensions.
     """
-    for t in (JointType.SPHERICAL, JointType.FREE):
-        if t not in model.type_dofs:
-            continue
-        idx = model.type_dofs[t]                                      # (n, k)
+    for t, idx in model.rotvec_groups:                                  # idx (n, k)
         r = q[..., idx][..., -3:]
         J = so3_right_jacobian(r)                                     # (*B, n, 3, 3)
         if t == JointType.FREE:

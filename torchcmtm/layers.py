@@ -45,7 +45,7 @@ from .kinematics import (
     link_poses,
     world_motion_at,
 )
-from .model import Frame, JointType, Model
+from .model import Frame, Model
 
 PARAMS = ("R_off", "p_off", "mass", "com", "inertia")
 _LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
@@ -216,12 +216,8 @@ def _jet_from_tensors(model: Model, qdot: Tensor, qddot: Tensor, tensors: Sequen
                       ) -> list:
     """The jet groups back from :func:`_jet_tensors` (groups in the order of
     :func:`~torchcmtm.jacobians._rate_jets`; the rates gathered from qdot, qddot)."""
-    types = [t for t in (JointType.SPHERICAL, JointType.FREE) if t in model.type_dofs]
-    groups = []
-    for i, t in enumerate(types):
-        idx = model.type_dofs[t]
-        groups.append(_JetGroup(idx, *tensors[5 * i:5 * i + 5], qdot[..., idx], qddot[..., idx]))
-    return groups
+    return [_JetGroup(idx, *tensors[5 * i:5 * i + 5], qdot[..., idx], qddot[..., idx])
+            for i, (_, idx) in enumerate(model.rotvec_groups)]
 
 
 def _torques_and_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor,
@@ -290,7 +286,7 @@ class InverseDynamicsFunction(torch.autograd.Function):
                 if need[i]:
                     out[i] = (g.unsqueeze(-2) @ J).squeeze(-2).sum_to_size(x.shape)
         elif any(need[:3]):
-            if torch.is_grad_enabled() or ctx.n_state == 0:   # double backward: from q, qd, qdd
+            if torch.is_grad_enabled():   # double backward: from q, qd, qdd, differentiably
                 state = _vjp_state(model, coords, q, qd, qdd)
             else:
                 R, p, *rest = saved[n_in:]

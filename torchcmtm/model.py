@@ -251,6 +251,11 @@ class Model:
                 self.type_dofs[t] = torch.tensor(
                     [[self.v_start[i] + k for k in range(NV_OF[t])] for i in links],
                     dtype=torch.long, device=dev)
+        # the joints with rotation-vector coordinates, one group per type (spherical, free):
+        # (type, dofs (n, nv_t)), the groups of the jet map and the manifold retraction
+        self.rotvec_groups = [(t, self.type_dofs[t]) for t in (JointType.SPHERICAL,
+                                                               JointType.FREE)
+                              if t in self.type_dofs]
         perm = torch.cat(list(self.type_links.values()))
         self.type_order_inv = torch.empty_like(perm)
         self.type_order_inv[perm] = torch.arange(L, device=dev)

@@ -337,10 +337,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
     q, v, _, batch = as_state(model, q, v)
     q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
     out = q + v
-    for t in (JointType.SPHERICAL, JointType.FREE):
-        if t not in model.type_dofs:
-            continue
-        dofs = model.type_dofs[t]                                    # (n, nv_t)
+    for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
         qt, vt = q[..., dofs], v[..., dofs]
         R = so3_exp(qt[..., -3:])
         rot = so3_log(R @ so3_exp(vt[..., -3:]))

@@ -327,8 +327,8 @@ _SERIES["_SERIES_ORDERS"] = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
 def _series(s: Tensor, deriv: int) -> Tensor:
     """The three series of :func:`_series_coefficients` at s (*,) by Horner's rule, all at
     once: (3, *)."""
-    C = _constant(f"_SERIES_{deriv}", s, _SERIES)[..., None]            # (terms, 3, 1)
-    C = C.reshape(C.shape[:2] + (1,) * s.ndim)
+    C = _constant(f"_SERIES_{deriv}", s, _SERIES)
+    C = C.reshape(C.shape + (1,) * s.ndim)                             # (terms, 3, 1...)
     out = C[0].expand((3,) + s.shape)
     for c in C[1:]:
         out = torch.addcmul(c, out, s)
