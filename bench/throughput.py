@@ -8,9 +8,9 @@ ones) this times, per sample, at several batch sizes and dtypes:
 * ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
   chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library's own CPU
   chunking is a Python loop that dynamo would unroll.  Each chunk size of
-  ``--compile-chunk`` (default 256 and 1024) is compiled and timed, one row each, and the
+  ``--compile-chunk`` (default 1024 and 4096) is compiled and timed, one row each, and the
   summary takes the fastest per robot.  On CPUs inductor gets
-  ``torchcmtm.compile_options("cpu")`` (128-bit vectors, fused multiply-adds).  Only with
+  ``torchcmtm.compile_options("cpu")`` (``cpp.simdlen`` 128, fused multiply-adds).  Only with
   ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and the compile
   time (first call) is recorded, the timing repeats warm calls, and the first chunk's
   result is compared with eager (``max_abs_diff``);
@@ -624,9 +624,9 @@ def main() -> None:
                     "memory probe (< 2 min)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--compile-batches", type=int, nargs="+", default=[4096])
-    ap.add_argument("--compile-chunk", type=int, nargs="+", default=[256, 1024],
+    ap.add_argument("--compile-chunk", type=int, nargs="+", default=[1024, 4096],
                     help="samples per compiled call on CPUs, each timed (divisors of the "
-                         "batches; default 256 1024)")
+                         "batches; default 1024 4096)")
     ap.add_argument("--compile-default", action="store_true",
                     help="with --compile, also time inductor's default options on CPUs "
                          "(compiled_default; compiled uses torchcmtm.compile_options)")

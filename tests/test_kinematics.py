@@ -375,6 +375,23 @@ def test_subtree_and_ancestor_sums_match_the_ancestor_table(name):
                           atol=1e-14)
 
 
+@pytest.mark.parametrize("name", ["serial_revolute", "branched_mixed", "floating_branched"])
+def test_compiled_subtree_and_ancestor_sums_equal_the_level_sums(name):
+    """Under torch.compile the sums are one per link (``_per_link_sums``) instead of
+    level-wise ``index_add_``; both give the same values, along any dimension."""
+    from torchcmtm.kinematics import ancestor_sum, subtree_sum
+
+    model = rb.tree(name)[0]
+    x = torch.randn(3, 5, model.n_links, dtype=torch.float64,
+                    generator=torch.Generator().manual_seed(6))
+    torch._dynamo.reset()
+    for dim, xx in ((-1, x), (-2, x.movedim(-1, -2))):
+        for fn in (lambda y: subtree_sum(model, y, dim), lambda y: ancestor_sum(model, y, dim),
+                   lambda y: ancestor_sum(model, y, dim, inclusive=True)):
+            compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
+            assert torch.allclose(compiled(xx), fn(xx), rtol=0, atol=1e-14)
+
+
 @pytest.mark.parametrize("name", ["serial_spherical", "branched_mixed", "floating_branched"])
 def test_world_motion_equals_the_local_kinematics_seen_from_the_world(name):
     """world_motion's path sums equal A_j applied to the local recursion's twists (eqs. 46,

@@ -26,13 +26,15 @@ def compile_options(device: torch.device | str = "cpu") -> dict[str, object]:
     """Inductor options for ``torch.compile(..., options=compile_options(device))`` of this
     library's functions.
 
-    On CPUs: 128-bit vectors (``cpp.simdlen``), because inductor vectorises the innermost
-    dimension, here mostly a 3-, 6- or 9-wide block, and its default width (16 doubles per
-    vector on AVX-512) leaves most lanes idle; and, where this torch has the option,
-    floating-point contraction into fused multiply-adds
-    (``cpp.enable_floating_point_contract_flag``; results then differ from eager in the last
-    bits).  Both make the compiled torque Jacobian faster (bench/throughput.py
-    --compile-default).  On other devices: no options (inductor's defaults).
+    On CPUs: ``cpp.simdlen`` 128 and, where this torch has the option, floating-point
+    contraction into fused multiply-adds (``cpp.enable_floating_point_contract_flag``;
+    results then differ from eager in the last bits).  Inductor vectorises the innermost
+    dimension, here mostly a 3-, 6- or 9-wide block, and its default vectors (4 doubles on
+    AVX2, 8 on AVX-512) leave most lanes idle.  128 bits is NEON's width on ARM; x86 has no
+    vector ISA of that width, so there inductor writes plain loops and the C++ compiler
+    (``-O3 -march=native``) vectorises and contracts what it can.  Both make the compiled
+    torque Jacobian faster (bench/throughput.py --compile-default).  On other devices: no
+    options (inductor's defaults).
     """
     if torch.device(device).type != "cpu":
         return {}

@@ -294,19 +294,21 @@ def _force_products(a: Tensor, C: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     return ell, _stack_columns(Psi.unbind(-2))
 
 
-def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
-                   desc: Tensor | None, out: Tensor | None = None) -> Tensor:
+def _pair_products(model: Model, rows: Sequence[int] | None, ell: Tensor, a: Tensor,
+                   C: Tensor, Psi: Tensor, anc: Tensor, desc: Tensor | None,
+                   out: Tensor | None = None) -> Tensor:
     """Torque rows against all columns: ``ell_r . C_c`` on ancestor pairs, ``a_r . Psi_c``
     on descendant pairs, zero elsewhere (:func:`torque_jacobian`), (*B, n_r, 3 nv).
 
-    ell (*B, n_r, 9), a (*B, n_r, 6): row factors; C (*B, nv, 9, 3), Psi (*B, nv, 6, 3):
-    columns (:func:`_force_columns`, :func:`_descendant_columns`); anc (n_r, 3 nv) bool and
-    desc (n_r, 3 nv) (None for chains, whose pairs are all related) select the pairs.
-    Eager: two batched products (the first into ``out``) and a select.  Under
-    ``torch.compile``: the 9- and 6-term sums written out (``addcmul``) on the columns
-    flattened to (*B, k, 3 nv), contiguous there (:func:`_stack_columns`), which inductor
-    fuses into one vectorised kernel that writes each entry once; the external batched
-    products and the select would write the output-sized tensor three times.
+    rows: the DoFs of the rows (None: all); ell (*B, n_r, 9), a (*B, n_r, 6): row
+    factors; C (*B, nv, 9, 3), Psi (*B, nv, 6, 3): columns (:func:`_force_columns`,
+    :func:`_descendant_columns`); anc (n_r, 3 nv) bool and desc (n_r, 3 nv) (None for
+    chains, whose pairs are all related) select the pairs.  Eager: two batched products
+    (the first into ``out``) and a select.  Under ``torch.compile``: the 9- and 6-term sums
+    written out (``addcmul``) on the ancestor and the descendant pairs only
+    (:func:`_pair_lists`), and one gather into place, which inductor fuses into a few
+    loops; the batched products would be external kernels, and a select would evaluate
+    both sums at every entry.
     """
     if not torch.compiler.is_compiling():
         X = torch.matmul(ell, _flat_columns(C), out=out)
@@ -314,16 +316,47 @@ def _pair_products(ell: Tensor, a: Tensor, C: Tensor, Psi: Tensor, anc: Tensor,
         if desc is not None:
             Y = Y.mul_(desc)
         return torch.where(anc, X, Y, out=out)
-    Cf, Pf = _flat_columns(C), _flat_columns(Psi)                    # (*B, k, 3 nv)
-    X = ell[..., :, 0, None] * Cf[..., None, 0, :]
+    ra, ca, rd, cd, pos = (torch.tensor(x, dtype=torch.long, device=a.device)
+                           for x in _pair_lists(model, rows))
+    Cf, Pf = _flat_columns(C).index_select(-1, ca), _flat_columns(Psi).index_select(-1, cd)
+    ell, a = ell.index_select(-2, ra), a.index_select(-2, rd)     # (*B, P, k)
+    X = ell[..., 0] * Cf[..., 0, :]
     for k in range(1, 9):
-        X = torch.addcmul(X, ell[..., :, k, None], Cf[..., None, k, :])
-    Y = a[..., :, 0, None] * Pf[..., None, 0, :]
+        X = torch.addcmul(X, ell[..., k], Cf[..., k, :])
+    Y = a[..., 0] * Pf[..., 0, :]
     for k in range(1, 6):
-        Y = torch.addcmul(Y, a[..., :, k, None], Pf[..., None, k, :])
-    if desc is not None:
-        Y = Y * desc
-    return torch.where(anc, X, Y)
+        Y = torch.addcmul(Y, a[..., k], Pf[..., k, :])
+    flat = torch.cat((X, Y, X.new_zeros(X.shape[:-1] + (1,))), -1).index_select(-1, pos)
+    return flat.unflatten(-1, (anc.shape[0], anc.shape[1]))
+
+
+def _pair_lists(model: Model, rows: Sequence[int] | None
+                ) -> tuple[list[int], list[int], list[int], list[int], list[int]]:
+    """The related (row, column) pairs of :func:`_pair_products`, from the model's Python
+    tables (no tensor data is read, so that ``torch.compile`` traces it as constants).
+
+    Returns the row positions and columns of the ancestor pairs (``link(c) in P^(link(r))``)
+    and of the descendant pairs, and for every entry of the (n_r, 3 nv) result, row-major,
+    its place in ``[ancestor pairs | descendant pairs | 0]``.
+    """
+    rows = range(model.nv) if rows is None else rows
+    dl, anc, nv = model.dof_link_list, model.ancestor_table, model.nv
+    ra, ca, rd, cd, kind = [], [], [], [], []
+    for i, r in enumerate(rows):
+        for c in range(3 * nv):
+            j, k = dl[r], dl[c % nv]
+            if anc[j][k]:
+                kind.append((0, len(ra)))
+                ra.append(i)
+                ca.append(c)
+            elif anc[k][j]:
+                kind.append((1, len(rd)))
+                rd.append(i)
+                cd.append(c)
+            else:
+                kind.append((2, 0))
+    base = (0, len(ra), len(ra) + len(rd))
+    return ra, ca, rd, cd, [base[t] + n for t, n in kind]
 
 
 def _split(x: Tensor) -> Jacobian:
@@ -716,11 +749,11 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     anc, desc = model.anc_cols, None if model.is_chain else model.desc_cols
-    r = None                                                   # all rows
+    r = dofs = None                                            # all rows
     if rows is not None:
         joints = [rows] if isinstance(rows, (int, str)) else list(rows)
-        r = torch.tensor([d for j in joints for d in model.joint_dofs(j)], dtype=torch.long,
-                         device=model.device)
+        dofs = [d for j in joints for d in model.joint_dofs(j)]
+        r = torch.tensor(dofs, dtype=torch.long, device=model.device)
         anc, desc = anc[r], None if desc is None else desc[r]
     n_r = model.nv if r is None else r.numel()
 
@@ -728,7 +761,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         ell, Psi = _force_products(a, C, model.per_dof(x, -2))  # per DoF
         ell_r, a_r = (ell, a) if r is None else (ell.index_select(-2, r), a.index_select(-2, r))
-        jac = _split(_pair_products(ell_r, a_r, C, Psi, anc, desc, out))
+        jac = _split(_pair_products(model, dofs, ell_r, a_r, C, Psi, anc, desc, out))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac

@@ -64,7 +64,11 @@ def joint_transforms(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
         if t == JointType.REVOLUTE:
             axis = model.axis[model.type_links[t]]
             Ka = skew(axis)
-            s, c = torch.sin(qt)[..., None], torch.cos(qt)[..., None]
+            if torch.compiler.is_compiling():   # one buffer: computed once per joint, not
+                # in each of the nine entries of its rotation
+                s, c = torch.stack((torch.sin(qt), torch.cos(qt)))[..., None].unbind(0)
+            else:
+                s, c = torch.sin(qt)[..., None], torch.cos(qt)[..., None]
             eye = torch.eye(3, dtype=q.dtype, device=q.device)
             Rs.append(eye + s * Ka + (1 - c) * mm(Ka, Ka))
             ps.append(torch.zeros(batch + (n, 3), dtype=q.dtype, device=q.device))
@@ -107,14 +111,39 @@ def _accumulate_in_place() -> bool:
     return not under_func_transform()
 
 
+def _per_link_sums(model: Model, x: Tensor, dim: int, up: bool, inclusive: bool = True
+                   ) -> Tensor:
+    """:func:`subtree_sum` (``up=False``) or :func:`ancestor_sum` (``up=True``) as one sum
+    per link on the slices of ``x`` along ``dim``, in model order (parents come first).
+
+    For ``torch.compile``: the level-wise ``index_add_`` becomes a scatter that inductor
+    writes with atomic adds and a copy of ``x`` per level; these slice sums fuse.
+    """
+    xs, parents = list(x.unbind(dim)), model.parents
+    if not up:
+        for j in range(model.n_links - 1, -1, -1):
+            if parents[j] >= 0:
+                xs[parents[j]] = xs[parents[j]] + xs[j]
+        return torch.stack(xs, dim)
+    path = []                                   # sums over P^(j), the link and its ancestors
+    for j, pj in enumerate(parents):
+        path.append(xs[j] if pj < 0 else path[pj] + xs[j])
+    if not inclusive:
+        path = [torch.zeros_like(xs[j]) if pj < 0 else path[pj] for j, pj in enumerate(parents)]
+    return torch.stack(path, dim)
+
+
 def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
     """``y_j = x_j + sum_{k in C(j)} y_k``: sums of a per-link tensor over subtrees.
 
     ``x`` has the links along ``dim``; level-by-level backward accumulation, one Python
     iteration per tree depth (as eq. 38): in place on a copy of ``x`` in model order, or
-    (under ``torch.func`` transforms) on slices reordered by level.  Returns a tensor of the
-    shape of ``x``.
+    (under ``torch.func`` transforms) on slices reordered by level.  Under
+    ``torch.compile``: one sum per link, children before parents (:func:`_per_link_sums`).
+    Returns a tensor of the shape of ``x``.
     """
+    if torch.compiler.is_compiling():
+        return _per_link_sums(model, x, dim, up=False)
     if _accumulate_in_place():
         y = x.clone()
         for d in range(model.n_levels - 1, 0, -1):
@@ -132,6 +161,8 @@ def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> 
     ancestors (zero at the roots), or with ``inclusive`` over ``P^(k)``, the link and its
     ancestors (eq. 33); level-by-level forward pass, accumulated as :func:`subtree_sum`.
     Same shape as ``x``."""
+    if torch.compiler.is_compiling():
+        return _per_link_sums(model, x, dim, up=True, inclusive=inclusive)
     if _accumulate_in_place():
         y = x.clone() if inclusive else torch.zeros_like(x)
         for d in range(1, model.n_levels):

@@ -234,6 +234,8 @@ class Model:
                 anc[j, k] = True
                 k = self.parents[k]
         self.ancestors = anc.to(dev)
+        self.dof_link_list = tuple(dof_link)
+        self.ancestor_table = tuple(tuple(row) for row in anc.tolist())   # Python bools
         dl = self.dof_link
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
@@ -284,7 +286,15 @@ class Model:
 
     def inertia_params(self) -> tuple[Tensor, Tensor, Tensor]:
         """Link inertias about the link origins, ``(m, m c, Ibar)`` (*Bm, L, ...), local."""
-        return inertia_params(self.mass, self.com, self.inertia)
+        m, h, Ibar = inertia_params(self.mass, self.com, self.inertia)
+        if not torch.compiler.is_compiling():
+            return m, h, Ibar
+        # under torch.compile one packed tensor: computed once per call, not inside every
+        # per-sample entry that reads it
+        batch = torch.broadcast_shapes(m.shape, h.shape[:-1], Ibar.shape[:-2])
+        x = torch.cat((m.expand(batch)[..., None], h.expand(batch + (3,)),
+                       Ibar.expand(batch + (3, 3)).flatten(-2)), dim=-1)
+        return x[..., 0], x[..., 1:4], x[..., 4:].unflatten(-1, (3, 3))
 
     def per_dof(self, x: Tensor, dim: int) -> Tensor:
         """Per-link values ``x`` (size L along ``dim``) taken at each DoF's link (size nv):
