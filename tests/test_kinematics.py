@@ -3,6 +3,7 @@ derivatives of the pose; frame motion; batching, dtypes and argument checks."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -385,11 +386,12 @@ def test_compiled_subtree_and_ancestor_sums_equal_the_level_sums(name):
     x = torch.randn(3, 5, model.n_links, dtype=torch.float64,
                     generator=torch.Generator().manual_seed(6))
     torch._dynamo.reset()
+    sums = (functools.partial(subtree_sum, model), functools.partial(ancestor_sum, model),
+            functools.partial(ancestor_sum, model, inclusive=True))
     for dim, xx in ((-1, x), (-2, x.movedim(-1, -2))):
-        for fn in (lambda y: subtree_sum(model, y, dim), lambda y: ancestor_sum(model, y, dim),
-                   lambda y: ancestor_sum(model, y, dim, inclusive=True)):
+        for fn in sums:
             compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
-            assert torch.allclose(compiled(xx), fn(xx), rtol=0, atol=1e-14)
+            assert torch.allclose(compiled(xx, dim=dim), fn(xx, dim=dim), rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("name", ["serial_spherical", "branched_mixed", "floating_branched"])
