@@ -15,8 +15,9 @@ B-spline of 24 bases 0.1 s apart (2 s, resting at both ends), sampled at 2001 in
 
 Both runs start from the same parameters in the same process; the script reports time per
 cost evaluation (forward + backward; median of 15 repeats, the two methods' repeats
-interleaved round by round) and per L-BFGS iteration (strong-Wolfe line search, one run
-each), and checks that the two gradients agree.  ``python bench/optim_step.py [--quick]`` writes
+interleaved round by round) and per L-BFGS iteration (strong-Wolfe line search; median of
+5 runs from the same start, interleaved in the same way), and checks that the two
+gradients agree.  ``python bench/optim_step.py [--quick]`` writes
 ``bench/results/optim_step{,_quick}.{csv,json,png}``.
 """
 
@@ -94,7 +95,8 @@ def interleaved(fns: dict, repeats: int) -> dict:
     return {k: {"median_s": statistics.median(v), "min_s": min(v)} for k, v in times.items()}
 
 
-def run(n_samples: int, lbfgs_iters: int, repeats: int) -> tuple[list[dict], dict]:
+def run(n_samples: int, lbfgs_iters: int, repeats: int, lbfgs_repeats: int
+        ) -> tuple[list[dict], dict]:
     problems = {name: make_problem(n_samples, analytical)
                 for name, analytical in (("analytical", True), ("autograd", False))}
 
@@ -111,25 +113,37 @@ def run(n_samples: int, lbfgs_iters: int, repeats: int) -> tuple[list[dict], dic
         fns[(name, "eval")] = functools.partial(fwd_bwd, traj, cost)
         fns[(name, "forward")] = lambda cost=cost: cost().detach()
     t = interleaved(fns, repeats)
-    rows = []
-    for name, (traj, cost) in problems.items():
+
+    def lbfgs(traj, cost, z0, state):
+        """One L-BFGS step of ``lbfgs_iters`` iterations from ``z0``; its counters into
+        ``state``."""
+        with torch.no_grad():
+            traj.z.copy_(z0)
         opt = torch.optim.LBFGS(traj.parameters(), lr=1.0, max_iter=lbfgs_iters,
                                 max_eval=4 * lbfgs_iters, tolerance_grad=0.0,
                                 tolerance_change=0.0, history_size=10,
                                 line_search_fn="strong_wolfe")
-        loss0 = float(cost().detach())
-        t0 = time.perf_counter()
         opt.step(functools.partial(fwd_bwd, traj, cost))
-        wall = time.perf_counter() - t0
-        state = opt.state[traj.z]
-        n_iter, n_eval = state["n_iter"], state["func_evals"]
+        state.update(opt.state[traj.z])
+
+    starts = {name: traj.z.detach().clone() for name, (traj, _) in problems.items()}
+    loss_start = {name: float(cost().detach()) for name, (_, cost) in problems.items()}
+    states: dict = {name: {} for name in problems}
+    walls = interleaved({name: functools.partial(lbfgs, traj, cost, starts[name],
+                                                 states[name])
+                         for name, (traj, cost) in problems.items()}, lbfgs_repeats)
+    rows = []
+    for name, (_, cost) in problems.items():
+        n_iter, n_eval = states[name]["n_iter"], states[name]["func_evals"]
+        wall = walls[name]["median_s"]
         t_eval, t_fwd = t[(name, "eval")], t[(name, "forward")]
         rows.append({"backward": name, "samples": n_samples,
                      "eval_s": t_eval["median_s"], "eval_min_s": t_eval["min_s"],
                      "forward_only_s": t_fwd["median_s"],
                      "backward_only_s": t_eval["median_s"] - t_fwd["median_s"],
                      "lbfgs_iters": n_iter, "lbfgs_evals": n_eval, "lbfgs_wall_s": wall,
-                     "per_iter_s": wall / max(n_iter, 1), "loss_start": loss0,
+                     "per_iter_s": wall / max(n_iter, 1),
+                     "loss_start": loss_start[name],
                      "loss_end": float(cost().detach())})
         print_table(rows[-1:], ["backward", "eval_s", "forward_only_s", "backward_only_s",
                                 "lbfgs_iters", "lbfgs_evals", "per_iter_s", "loss_end"])
@@ -166,17 +180,20 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=2001)
     ap.add_argument("--iters", type=int, default=10, help="L-BFGS iterations (10)")
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--lbfgs-repeats", type=int, default=5,
+                    help="L-BFGS runs per method, from the same start (5)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="3 iterations, 5 repeats")
+    ap.add_argument("--quick", action="store_true",
+                    help="3 iterations, 5 repeats, 2 L-BFGS runs")
     args = ap.parse_args()
     if args.quick:
-        args.iters, args.repeats = 3, 5
+        args.iters, args.repeats, args.lbfgs_repeats = 3, 5, 2
     threads = set_threads(args.threads)
     meta = machine_info()
     meta.update(threads=threads, dtype="float64", samples=args.samples,
                 problem="5 spherical links, no gravity, B-spline 24 bases degree 4, coords q")
     t0 = time.perf_counter()
-    rows, check = run(args.samples, args.iters, args.repeats)
+    rows, check = run(args.samples, args.iters, args.repeats, args.lbfgs_repeats)
     meta.update(check, wall_s=time.perf_counter() - t0)
     ratio = rows[1]["eval_s"] / rows[0]["eval_s"]
     meta["autograd/analytical_eval"] = ratio
