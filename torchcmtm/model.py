@@ -226,16 +226,17 @@ class Model:
                 self.level_link_parents.append(torch.tensor(
                     [self.parents[i] for i in links], dtype=torch.long, device=dev))
             start = end
-        # ancestor table: anc[j, k] = k in P^(j) = {j and its ancestors} (eq. 33)
-        anc = torch.zeros(L, L, dtype=torch.bool)
+        # ancestor table: anc[j][k] = k in P^(j) = {j and its ancestors} (eq. 33); the Python
+        # tables serve code that torch.compile traces (no tensor data read there)
+        anc = [[False] * L for _ in range(L)]
         for j in range(L):
             k = j
             while k >= 0:
-                anc[j, k] = True
+                anc[j][k] = True
                 k = self.parents[k]
-        self.ancestors = anc.to(dev)
+        self.ancestor_table = tuple(tuple(row) for row in anc)
+        self.ancestors = torch.tensor(anc, dtype=torch.bool, device=dev)
         self.dof_link_list = tuple(dof_link)
-        self.ancestor_table = tuple(tuple(row) for row in anc.tolist())   # Python bools
         dl = self.dof_link
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
@@ -304,9 +305,14 @@ class Model:
 
     def link_sums(self, x: Tensor, dim: int) -> Tensor:
         """Per-DoF values ``x`` (size nv along ``dim``) summed over each link's DoFs (size L),
-        the adjoint of :meth:`per_dof`; ``x`` itself when every link has one DoF."""
+        the adjoint of :meth:`per_dof`; ``x`` itself when every link has one DoF.  Under
+        ``torch.compile`` one sum over each link's DoF slice (they are contiguous): inductor
+        writes the ``index_add`` as atomic adds."""
         if self.nv == self.n_links:
             return x
+        if torch.compiler.is_compiling():
+            return torch.stack([x.narrow(dim, s, n).sum(dim)
+                                for s, n in zip(self.v_start, self.link_nv)], dim)
         shape = list(x.shape)
         shape[dim] = self.n_links
         return x.new_zeros(shape).index_add(dim, self.dof_link, x)
