@@ -63,13 +63,18 @@ def fig2(data: dict) -> str:
     return "\n".join(out)
 
 
-def per_sample(rows: list[dict], robot: str, batch: int, method: str) -> float | None:
+def float64_row(rows: list[dict], robot: str, batch: int, method: str) -> dict | None:
+    """The float64 row of a method at a point (None if it was not run)."""
     for r in rows:
         if (r["robot"], r["batch"], r["method"], r["dtype"]) == (robot, batch, method,
-                                                                  "float64") \
-                and r["status"] == "ok":
-            return r["per_sample_us"]
+                                                                  "float64"):
+            return r
     return None
+
+
+def per_sample(rows: list[dict], robot: str, batch: int, method: str) -> float | None:
+    r = float64_row(rows, robot, batch, method)
+    return r["per_sample_us"] if r is not None and r["status"] == "ok" else None
 
 
 def compiled_best(rows: list[dict], robot: str, batch: int) -> tuple[float, int] | None:
@@ -130,15 +135,6 @@ def throughput(data: dict, compiled: dict | None) -> str:
     return "\n".join(out)
 
 
-def status(rows: list[dict], robot: str, batch: int, method: str) -> str | None:
-    """The float64 status of a method at a point (None if it was not run)."""
-    for r in rows:
-        if (r["robot"], r["batch"], r["method"], r["dtype"]) == (robot, batch, method,
-                                                                  "float64"):
-            return r["status"]
-    return None
-
-
 def adam(rows: list[dict]) -> str:
     """adam-robotics' Jacobian against the same run's eager analytical one, batch 4096."""
     out = ["| robot | adam-robotics, vmap(jacrev) (us/sample, batch 4096) | torchcmtm eager | "
@@ -146,7 +142,8 @@ def adam(rows: list[dict]) -> str:
     for robot, _ in README_ROBOTS:
         a, e = per_sample(rows, robot, 4096, "adam"), per_sample(rows, robot, 4096, "analytical")
         if a is None:
-            why = (status(rows, robot, 4096, "adam") or "not run")[:80].replace("|", "/")
+            row = float64_row(rows, robot, 4096, "adam")
+            why = (row["status"] if row else "not run")[:80].replace("|", "/")
             out.append(f"| {robot} | {why} | {fmt(e)} | |")
         else:
             out.append(f"| {robot} | {fmt(a)} | {fmt(e)} | {fmt(a / e) if e else ''} |")
