@@ -4,8 +4,9 @@ For chains of N revolute joints (random axes, offsets and inertias, seeded; grav
 times ``d tau_0 / d(q, qd, qdd)`` by
 
 * CMTM: ``torchcmtm.torque_jacobian(model, q, qd, qdd, rows=[0])``, O(N);
-* conventional: :func:`conventional.conventional_torque_jacobian`, the joint-by-joint
-  differentiated Newton-Euler recursion of the paper's reference [25], O(N^2),
+* conventional: :class:`conventional.ConventionalJacobian`, the joint-by-joint
+  differentiated Newton-Euler recursion of the paper's reference [25], O(N^2) (its model
+  tables built before the timing, as the Model's are for CMTM),
 
 checks that both give the same row, and fits log-log slopes of time against N, for one state
 and for a batch of states.  Run from the repository root::
@@ -25,7 +26,7 @@ import time
 
 import torch
 from _common import machine_info, measure, print_table, result_stem, save_results, set_threads
-from conventional import conventional_torque_jacobian
+from conventional import ConventionalJacobian
 
 import torchcmtm
 
@@ -91,7 +92,7 @@ def run(ns, batches, budget_s: float) -> list[dict]:
             J_cmtm, t_cmtm = timed(functools.partial(
                 torchcmtm.torque_jacobian, model, q, qd, qdd, rows=[0]), budget_s)
             J_conv, t_conv = timed(functools.partial(
-                conventional_torque_jacobian, model, q, qd, qdd), budget_s)
+                ConventionalJacobian(model), q, qd, qdd), budget_s)
             scale = max(float(x.abs().max()) for x in J_cmtm)
             err = max(float((a[..., :1, :] - b).abs().max()) for a, b in zip(J_conv, J_cmtm))
             assert err <= 1e-10 * max(scale, 1.0), \

@@ -47,14 +47,14 @@ def test_conventional_equals_cmtm(n, branching, prismatic, gravity):
     model = random_tree(n, seed=n, branching=branching, prismatic=prismatic)
     g = torch.Generator().manual_seed(100 + n)
     q, qd, qdd = (torch.randn(3, n, generator=g, dtype=torch.float64) for _ in range(3))
-    conv = conventional.conventional_torque_jacobian(model, q, qd, qdd, gravity=gravity)
+    jacobian = conventional.ConventionalJacobian(model)        # tables built once, reused
+    conv = jacobian(q, qd, qdd, gravity=gravity)
     ref = torchcmtm.torque_jacobian(model, q, qd, qdd, gravity=gravity)
     for a, b in zip(conv, ref):
         assert a.shape == b.shape == (3, n, n)
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12 * max(1.0, float(b.abs().max())))
     row0 = torchcmtm.torque_jacobian(model, q[0], qd[0], qdd[0], rows=[0], gravity=gravity)
-    for a, b in zip(conventional.conventional_torque_jacobian(model, q[0], qd[0], qdd[0],
-                                                              gravity=gravity), row0):
+    for a, b in zip(jacobian(q[0], qd[0], qdd[0], gravity=gravity), row0):
         torch.testing.assert_close(a[:1], b, rtol=0, atol=1e-12 * max(1.0, float(b.abs().max())))
 
 
