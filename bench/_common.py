@@ -82,14 +82,25 @@ def set_threads(n: int) -> int:
     return torch.get_num_threads()
 
 
-def cpu_model() -> str:
+def _cpuinfo_field(name: str) -> str | None:
+    """The first ``name : value`` of /proc/cpuinfo (Linux), or None."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.split(":", 1)[0].strip() == name:
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor() or "unknown"
+    return None
+
+
+def cpu_model() -> str:
+    return _cpuinfo_field("model name") or platform.processor() or "unknown"
+
+
+def cpu_vector_flags() -> list[str]:
+    """The x86 vector extensions the CPU reports (what inductor's and gcc's code can use)."""
+    flags = set((_cpuinfo_field("flags") or "").split())
+    return [f for f in ("avx", "avx2", "fma", "avx512f") if f in flags]
 
 
 def _git(*args: str) -> str:
@@ -101,7 +112,8 @@ def _git(*args: str) -> str:
 
 
 def library_fingerprint() -> dict:
-    """Where torchcmtm was imported from, git HEAD, whether its sources differ, a hash."""
+    """Where torchcmtm was imported from, git HEAD, whether its sources (and the benchmark
+    scripts, results aside) differ from it, a hash of the library's sources."""
     pkg = Path(torchcmtm.__file__).resolve().parent
     h = hashlib.sha256()
     for f in sorted(pkg.glob("*.py")):
@@ -110,6 +122,8 @@ def library_fingerprint() -> dict:
     path = str(pkg.relative_to(REPO)) if pkg.is_relative_to(REPO) else "site-packages"
     return {"path": path, "git_head": _git("rev-parse", "--short", "HEAD"),
             "git_dirty_files": _git("status", "--porcelain", "--", "torchcmtm").splitlines(),
+            "bench_dirty_files": _git("status", "--porcelain", "--", "bench",
+                                      ":!bench/results").splitlines(),
             "sources_sha256": h.hexdigest()[:16]}
 
 
@@ -118,6 +132,7 @@ def machine_info(device: torch.device | str = "cpu") -> dict:
     info = {
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "cpu_model": cpu_model(),
+        "cpu_vector_flags": cpu_vector_flags(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch_interop_threads": torch.get_num_interop_threads(),
