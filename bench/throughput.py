@@ -517,7 +517,12 @@ def profile(robot: str, batches, device, threads: int) -> Path:
     model = model.to(device=device)
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA]
                                      if torch.device(device).type == "cuda" else [])
-    text = []
+    meta = machine_info(device)
+    lib = meta["torchcmtm"]
+    text = [f"# {meta['date_utc']}, {meta['cpu_model']} ({meta['cpu_count']} cores), torch "
+            f"{meta['torch_version']}, torchcmtm at {lib['git_head']} (uncommitted: "
+            f"{lib['git_dirty_files'] + lib['bench_dirty_files'] or 'none'}), load average "
+            f"{meta['loadavg_at_start'][0]:.1f} at start"]
     for B in batches:
         q, qd, qdd = random_state(model, (B,), seed=B)
         fn = functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
