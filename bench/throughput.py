@@ -35,7 +35,8 @@ set size is reset (``/proc/self/clear_refs``) and the result is ``VmHWM`` after 
 
     python bench/throughput.py                  # default (~10 min on 2 CPU cores)
     python bench/throughput.py --quick          # < 2 min
-    python bench/throughput.py --compile --batches 64 4096 --dtypes float64 --no-memory
+    python bench/throughput.py --compile --compile-default --compile-batches 1 4096 \
+        --batches 1 64 4096 --dtypes float64 --no-memory    # the README's compile run
     python bench/throughput.py --device cuda    # on a GPU machine
     python bench/throughput.py --profile talos_reduced   # torch.profiler top ops, batch 1, 4096
 
