@@ -94,6 +94,7 @@ def _cpuinfo_field(name: str) -> str | None:
 
 
 def cpu_model() -> str:
+    """The CPU model name (/proc/cpuinfo on Linux, else the platform's)."""
     return _cpuinfo_field("model name") or platform.processor() or "unknown"
 
 
