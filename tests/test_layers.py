@@ -346,6 +346,44 @@ def test_to_cuda_matches_cpu():
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("make", [lambda m: InverseDynamics(m, analytical_grad=False),
+                                  lambda m: TorqueJacobian(m),
+                                  lambda m: ForwardKinematics(m)],
+                         ids=["inverse_dynamics_autograd", "torque_jacobian", "kinematics"])
+def test_layers_compile_to_one_graph(make):
+    """The layers rebuild their Model from the module's tensors in every forward; that build
+    reads no tensor data, so dynamo traces the whole forward as one graph."""
+    layer = make(TREE)
+    x = state(TREE, (2,), seed=16)
+    compiled = torch.compile(layer, backend="eager", fullgraph=True)
+    for a, b in zip(*(torch.utils._pytree.tree_leaves(f(*x)) for f in (compiled, layer))):
+        assert rel(a, b) < 1e-14                        # compile-path forms: rounding only
+
+
+def test_model_chain_flag_matches_its_dof_tables():
+    for model, chain in ((TREE, False), (CHAIN, True)):
+        assert model.is_chain is chain
+        assert chain == bool((model.anc_dof | model.desc_dof).all())
+
+
+def test_constants_first_made_in_inference_mode_serve_autograd(monkeypatch):
+    """A first call under ``torch.inference_mode()`` must not leave inference tensors in the
+    structure-constant cache (float32: the cached copy is a new tensor) for later calls
+    that autograd records."""
+    monkeypatch.setattr(tc.spatial, "_CONSTANTS", {})
+    model = TREE.to(dtype=torch.float32)
+    q, qd, qdd = (x.float() for x in state(TREE, (3,), seed=18))
+    with torch.inference_mode():
+        tc.inverse_dynamics(model, q, qd, qdd)
+    q = q.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(tc.inverse_dynamics(model, q, qd, qdd).tau.sum(), q)
+    q64 = q.detach().double().requires_grad_(True)
+    (g64,) = torch.autograd.grad(tc.inverse_dynamics(TREE, q64, qd.double(),
+                                                     qdd.double()).tau.sum(), q64)
+    assert rel(g.double(), g64) < 1e-4
+
+
+@pytest.mark.slow
 def test_torch_compile_smoke():
     layer = InverseDynamics(TREE, coords="q")
     x = state(TREE, (2,), seed=15, requires_grad=True)

@@ -240,7 +240,8 @@ class Model:
         dl = self.dof_link
         self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
         self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
-        self.is_chain = bool((self.anc_dof | self.desc_dof).all())  # every DoF pair related
+        # every DoF pair related (from the Python table: no tensor read, no graph break)
+        self.is_chain = all(anc[j][k] or anc[k][j] for j in dof_link for k in dof_link)
         # the same per Jacobian column [theta | psi | psidot], (nv, 3 nv); desc as 0/1 weights
         self.anc_cols = self.anc_dof.repeat(1, 3)
         self.desc_cols = self.desc_dof.repeat(1, 3).to(dt)

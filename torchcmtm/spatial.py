@@ -72,13 +72,16 @@ _CONSTANTS: dict = {}
 def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
     """A structure tensor of ``table`` (default: this module's) in the dtype and device of
     ``like`` (cached; under ``torch.compile`` a constant of the graph, so that tracing does
-    not break here)."""
+    not break here).  The cached copy is made outside inference mode: a first call under
+    ``torch.inference_mode()`` would otherwise cache an inference tensor, which later
+    autograd-recorded calls could not save for backward."""
     table = _STRUCTURE if table is None else table
     if torch.compiler.is_compiling():
         return table[name].to(dtype=like.dtype, device=like.device)
     key = (id(table), name, like.dtype, like.device)
     if key not in _CONSTANTS:
-        _CONSTANTS[key] = table[name].to(dtype=like.dtype, device=like.device)
+        with torch.inference_mode(False):
+            _CONSTANTS[key] = table[name].to(dtype=like.dtype, device=like.device)
     return _CONSTANTS[key]
 
 
