@@ -231,7 +231,7 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     cen, a = P.centroidal, P.a
     L = model.n_links                                                # a root's parent: row L
     par = torch.tensor([L if model.parents[j] < 0 else model.parents[j]
-                        for j in model.dof_link.tolist()], dtype=torch.long, device=model.device)
+                        for j in model.dof_link_list], dtype=torch.long, device=model.device)
     zero6 = torch.zeros_like(P.nu[..., :1, :])
     nu_p = torch.cat((P.nu, zero6), -2).index_select(-2, par)        # the parents', zero at roots
     alpha_p = torch.cat((P.alpha, zero6), -2).index_select(-2, par)
