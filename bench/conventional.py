@@ -47,8 +47,8 @@ from torch import Tensor
 
 import torchcmtm
 from torchcmtm import JointType, Model
-from torchcmtm.kinematics import joint_transforms
-from torchcmtm.spatial import mm, rot, skew
+from torchcmtm.kinematics import joint_poses
+from torchcmtm.spatial import skew
 
 GRAVITY = (0.0, 0.0, -9.81)
 
@@ -171,11 +171,10 @@ class ConventionalJacobian:
             self.screws.append(Twist(L.s.lin * pick, L.s.ang * pick))
 
     def _levels(self, q: Tensor) -> list[_Level]:
-        """The levels with the joint poses ``A_i^{p(i)} = A(p_off, R_off) exp([(K_i q_i) .])``."""
+        """The levels with their joint poses ``A_i^{p(i)}`` filled in
+        (:func:`~torchcmtm.kinematics.joint_poses`)."""
         model = self.model
-        R_J, p_J = joint_transforms(model, q)
-        R_rel = mm(model.R_off, R_J)
-        p_rel = model.p_off + rot(model.R_off, p_J)
+        R_rel, p_rel = joint_poses(model, q)
         out = []
         for (s, e), L in zip(model.levels, self.constants):
             links = model.level_order[s:e]

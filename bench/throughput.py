@@ -11,7 +11,8 @@ ones) this times, per sample, at several batch sizes and dtypes:
   ``--compile-chunk`` (default 1024 and 4096) is compiled and timed, one row each, and the
   summary takes the fastest per robot.  On CPUs inductor gets
   ``torchcmtm.compile_options("cpu")`` (``cpp.simdlen`` 128, fused multiply-adds).  Only with
-  ``--compile``: compiling takes about a minute per shape on a 2-core CPU, and the compile
+  ``--compile``: compiling takes seconds to about a minute per shape on a 2-core CPU
+  (most for talos_reduced and inductor's default options), and the compile
   time (first call) is recorded, the timing repeats warm calls, and the first chunk's
   result is compared with eager (``max_abs_diff``);
   ``--compile-default`` also times inductor's default options (``compiled_default``);

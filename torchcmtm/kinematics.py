@@ -187,16 +187,24 @@ def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     return A_vec(model.per_dof(R, -3), model.per_dof(p, -2), model.K_dof)
 
 
+def joint_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
+    """Joint poses in the parent frames, ``A_j^{p(j)} = A(p_off, R_off) exp([(K_j q_j) .])``.
+
+    q (*B, nq) -> ``R_rel (*B', L, 3, 3)``, ``p_rel (*B', L, 3)``, ``*B'`` broadcast with the
+    model's batch (not expanded).
+    """
+    R_J, p_J = joint_transforms(model, q)
+    return mm(model.R_off, R_J), model.p_off + rot(model.R_off, p_J)
+
+
 def link_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """World poses by the pose chain ``A_j = A_{p(j)} A_j^{p(j)}`` (eq. 44, corrected).
 
     q (*B, nq) -> ``R (*B', L, 3, 3)``, ``p (*B', L, 3)`` (world, ``data.oMi``) and the joint
-    poses ``R_rel``, ``p_rel`` in the parent frames; ``*B'`` is q's batch broadcast with the
-    model's.  One Python iteration per tree depth.
+    poses ``R_rel``, ``p_rel`` in the parent frames (:func:`joint_poses`); ``*B'`` is q's
+    batch broadcast with the model's.  One Python iteration per tree depth.
     """
-    R_J, p_J = joint_transforms(model, q)
-    R_rel = mm(model.R_off, R_J)
-    p_rel = model.p_off + rot(model.R_off, p_J)
+    R_rel, p_rel = joint_poses(model, q)
     batch = torch.broadcast_shapes(R_rel.shape[:-3], p_rel.shape[:-2])
     R_rel, p_rel = R_rel.expand(batch + R_rel.shape[-3:]), p_rel.expand(batch + p_rel.shape[-2:])
     Rr, pr = to_levels(model, R_rel, -3), to_levels(model, p_rel, -2)
@@ -351,5 +359,5 @@ def base_acceleration(model: Model, gravity) -> Tensor | None:
 
 
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms", "link_poses", "world_motion", "world_motion_at", "subtree_sum",
-           "ancestor_sum", "world_axes"]
+           "joint_transforms", "joint_poses", "link_poses", "world_motion", "world_motion_at",
+           "subtree_sum", "ancestor_sum", "world_axes"]
