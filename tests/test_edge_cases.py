@@ -203,3 +203,31 @@ def test_bad_inputs_raise_clear_errors():
         tc.frame_motion(model, tc.forward_kinematics(model, q), ["nope"])
     with pytest.raises(IndexError, match="out of range"):
         tc.joint_wrench_jacobian(model, q, qd, qdd, links=[model.n_links])
+
+
+def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
+    """A flat gravity sequence is converted once per dtype and device (cached, made outside
+    inference mode); nested sequences (per-sample gravity) are converted each call.  All
+    give the results of the equivalent tensor."""
+    from torchcmtm import _checks
+
+    monkeypatch.setattr(_checks, "_SEQUENCES", {})
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=31, batch=(2,))
+    with torch.inference_mode():
+        first = _checks.as_vector("gravity", (0, 0, -9.81), model, 3)
+    again = _checks.as_vector("gravity", [0.0, 0.0, -9.81], model, 3)
+    assert again is first and not again.is_inference()
+    assert torch.equal(again, torch.tensor([0.0, 0.0, -9.81], dtype=torch_f64))
+    assert _checks.as_vector("gravity", (0, 0, -9.81), model.to(torch.float32), 3).dtype \
+        == torch.float32
+    per_sample = [[0.0, 0.0, -9.81], [0.5, 0.0, -9.0]]
+    ref = tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.tensor(per_sample,
+                                                                      dtype=torch_f64)).tau
+    assert torch.equal(tc.inverse_dynamics(model, q, qd, qdd, gravity=per_sample).tau, ref)
+    q = q.requires_grad_(True)
+    (g,) = torch.autograd.grad(tc.inverse_dynamics(model, q, qd, qdd, gravity=(0, 0, -9.81))
+                               .tau.sum(), q)
+    (g_ref,) = torch.autograd.grad(tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.tensor(
+        [0, 0, -9.81], dtype=torch_f64)).tau.sum(), q)
+    assert torch.equal(g, g_ref)

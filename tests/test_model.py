@@ -12,6 +12,7 @@ import pytest
 import robots as rb
 import torch
 
+import torchcmtm.model as model_module
 from torchcmtm import JointType, Model, ModelBuilder, forward_kinematics, inverse_dynamics
 from torchcmtm.urdf import URDFError
 
@@ -462,3 +463,79 @@ def test_builder_model_is_self_consistent():
     assert model.frames["tip"].link == 1
     close(model.frames["tip"].p, [0.2, 0, 0], 0)
     assert model.frames["base"].link == -1
+
+
+# --- shared structure tables -------------------------------------------------------------------
+
+
+def _with_axis(model: Model, axis: torch.Tensor) -> Model:
+    """``model`` with other joint axes, through the public constructor."""
+    return Model(model.joint_names, model.link_names, model.parents, model.joint_types, axis,
+                 model.R_off, model.p_off, model.mass, model.com, model.inertia, model.frames,
+                 continuous=model.continuous, name=model.name)
+
+
+def test_joint_screws_per_joint_type():
+    """``K_dof`` (eq. 35) of each DoF by joint type, and ``K_full = diag(K_i)``."""
+    model, _ = _mixed_model()
+    L, nv = model.n_links, model.nv
+    z3, eye3 = torch.zeros(3, dtype=F64), torch.eye(3, dtype=F64)
+    K_full = model.K_full.view(L, 6, nv)
+    for i, (t, s, n) in enumerate(zip(model.joint_types, model.v_start, model.link_nv)):
+        a = model.axis[i]
+        ref = {JointType.REVOLUTE: torch.cat((z3, a))[None],
+               JointType.PRISMATIC: torch.cat((a, z3))[None],
+               JointType.SPHERICAL: torch.cat((torch.zeros(3, 3, dtype=F64), eye3), 1),
+               JointType.FREE: torch.eye(6, dtype=F64)}[t]
+        assert torch.equal(model.K_dof[s:s + n], ref), t
+        assert torch.equal(K_full[i, :, s:s + n], ref.T)
+        assert not K_full[i, :, :s].any() and not K_full[i, :, s + n:].any()
+    assert {JointType.REVOLUTE, JointType.PRISMATIC, JointType.SPHERICAL,
+            JointType.FREE} == set(model.joint_types)
+
+
+def test_models_of_one_structure_share_their_index_tables():
+    """A rebuilt model (as a layer makes in every forward) reuses the structure's index
+    tables; the joint screws follow each model's own axes, and another dtype or structure
+    has tables of its own."""
+    model, pm = _mixed_model()
+    again = model.rebuilt()
+    assert again.ancestors is model.ancestors and again.level_links is model.level_links
+    assert again.type_dofs is model.type_dofs and again.desc_cols is model.desc_cols
+    flipped = _with_axis(model, -model.axis)
+    assert flipped.ancestors is model.ancestors
+    revolute = [i for i, t in enumerate(model.joint_types) if t == JointType.REVOLUTE]
+    s = model.v_start[revolute[0]]
+    assert torch.equal(flipped.K_dof[s], -model.K_dof[s]) and model.K_dof[s].any()
+    m32 = model.to(torch.float32)
+    assert m32.desc_cols.dtype == torch.float32 and m32.ancestors is not model.ancestors
+    chain = rb.torch_model("ur5")
+    assert chain.ancestors.shape == (6, 6) and chain.ancestors is not model.ancestors
+    # a model sharing the tables computes what Pinocchio does
+    q, qd, qdd = rb.random_state(again, seed=21)
+    close(inverse_dynamics(again, q, qd, qdd).tau, rb.pin_rnea(pm, again, q, qd, qdd)[0], 1e-12)
+
+
+def test_index_tables_first_made_in_inference_mode_serve_autograd(monkeypatch):
+    """Tables first cached during a call under ``torch.inference_mode()`` are not inference
+    tensors: a later model of the structure, made outside it, works with autograd."""
+    model, _ = _mixed_model()
+    q, qd, qdd = rb.random_state(model, seed=22)
+    q = q.requires_grad_(True)
+    (expected,) = torch.autograd.grad(inverse_dynamics(model, q, qd, qdd).tau.sum(), q)
+    monkeypatch.setattr(model_module, "_STRUCTURES", {})
+    with torch.inference_mode():
+        model.rebuilt()
+    later = model.rebuilt()
+    assert not later.level_links[1].is_inference() and not later.ancestors.is_inference()
+    (got,) = torch.autograd.grad(inverse_dynamics(later, q, qd, qdd).tau.sum(), q)
+    assert torch.equal(got, expected)
+
+
+def test_structure_table_cache_is_bounded(monkeypatch):
+    monkeypatch.setattr(model_module, "_STRUCTURES", {})
+    monkeypatch.setattr(model_module, "_MAX_STRUCTURES", 2)
+    models = [rb.torch_model(name).rebuilt() for name in ("ur5", "panda", "solo12")]
+    assert len(model_module._STRUCTURES) == 2
+    keys = list(model_module._STRUCTURES)
+    assert [k[0] for k in keys] == [m.parents for m in models[1:]]

@@ -20,9 +20,10 @@ spherical      3     rotation vector (angle-axis)       local angular velocity
 free           6     [position (3), rotation vector]    local twist [v; w] (Pinocchio)
 =============  ====  =================================  ================================
 
-Structure (parent indices, joint types, index tables) is plain integer data built once;
-parameters (offsets, inertias) are tensors that may require grad and may carry leading batch
-dimensions ``(*Bm, L, ...)`` (many robots).
+Structure (parent indices, joint types, index tables) is plain integer data, built once per
+structure, device and dtype and shared by the models that have it; parameters (offsets,
+inertias) are tensors that may require grad and may carry leading batch dimensions
+``(*Bm, L, ...)`` (many robots).
 """
 
 from __future__ import annotations
@@ -93,6 +94,128 @@ def rpy_to_matrix(rpy: Sequence[float]) -> Tensor:
         ],
         dtype=torch.float64,
     )
+
+
+_STRUCTURES: dict = {}
+_MAX_STRUCTURES = 256
+
+
+def _structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
+                      device: torch.device, dtype: torch.dtype) -> dict:
+    """The index tables of a tree, cached: every Model of one structure, device and dtype
+    shares them (a layer rebuilds its Model in every forward, and a rebuild then costs no
+    table construction, nor, on a GPU, host-to-device copies).  The cached tensors are made
+    outside inference mode, so that autograd-recorded calls may save them.  Under
+    ``torch.compile`` the tables are built afresh (constants of the graph; the cache is not
+    touched while tracing).  Read-only: the tuples and tensors are shared."""
+    if torch.compiler.is_compiling():
+        return _build_structure_tables(parents, joint_types, device, dtype)
+    key = (parents, joint_types, device, dtype)
+    tables = _STRUCTURES.get(key)
+    if tables is None:
+        with torch.inference_mode(False):
+            tables = _build_structure_tables(parents, joint_types, device, dtype)
+        if len(_STRUCTURES) >= _MAX_STRUCTURES:
+            del _STRUCTURES[next(iter(_STRUCTURES))]
+        _STRUCTURES[key] = tables
+    return tables
+
+
+def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
+                            device: torch.device, dtype: torch.dtype) -> dict:
+    """The tables of :class:`Model` that depend on the structure alone (see its attributes);
+    keys starting with "_" are the constant parts of ``K_dof`` and ``K_full``."""
+    L, dev = len(parents), device
+    nvs = [NV_OF[t] for t in joint_types]
+    nv = sum(nvs)
+    v_start = [sum(nvs[:i]) for i in range(L)]
+    dof_link = [i for i, n in enumerate(nvs) for _ in range(n)]
+    T: dict = {"dof_link_list": tuple(dof_link)}
+    T["dof_link"] = dl = torch.tensor(dof_link, dtype=torch.long, device=dev)
+    # K_dof = [axis; axis] * weights + units: weights pick the axis half of revolute (angular)
+    # and prismatic (linear) DoFs; units are the spherical (angular) and free columns
+    weights = torch.zeros(nv, 6, dtype=dtype)
+    units = torch.zeros(nv, 6, dtype=dtype)
+    for t, s in zip(joint_types, v_start):
+        if t == JointType.REVOLUTE:
+            weights[s, 3:] = 1
+        elif t == JointType.PRISMATIC:
+            weights[s, :3] = 1
+        elif t == JointType.SPHERICAL:
+            units[s:s + 3, 3:] = torch.eye(3, dtype=dtype)
+        else:
+            units[s:s + 6] = torch.eye(6, dtype=dtype)
+    T["_K_weights"], T["_K_units"] = weights.to(dev), units.to(dev)
+    # (L, 1, nv): 1 where DoF d belongs to link l
+    onehot = torch.zeros(L, 1, nv, dtype=dtype)
+    onehot[dof_link, 0, range(nv)] = 1
+    T["_dof_onehot"] = onehot.to(dev)
+    # tree levels: depth of each link; level order = links sorted by (depth, index)
+    depth = []
+    for par in parents:
+        depth.append(0 if par < 0 else depth[par] + 1)
+    T["depth"] = tuple(depth)
+    order = sorted(range(L), key=lambda i: (depth[i], i))
+    pos = {link: k for k, link in enumerate(order)}
+    T["level_order"] = torch.tensor(order, dtype=torch.long, device=dev)
+    T["level_order_inv"] = torch.tensor([pos[i] for i in range(L)], dtype=torch.long,
+                                        device=dev)
+    T["level_order_is_identity"] = order == list(range(L))
+    # per level: its span in level order, and in model order its links and their parents'
+    # positions in the previous level / indices (None at the roots)
+    levels, level_parent, level_links, level_link_parents = [], [], [], []
+    start = 0
+    for d in range(max(depth) + 1):
+        links = [i for i in order if depth[i] == d]
+        end = start + len(links)
+        levels.append((start, end))
+        level_links.append(torch.tensor(links, dtype=torch.long, device=dev))
+        if d == 0:
+            level_parent.append(None)
+            level_link_parents.append(None)
+        else:
+            prev_start = levels[d - 1][0]
+            level_parent.append(torch.tensor([pos[parents[i]] - prev_start for i in links],
+                                             dtype=torch.long, device=dev))
+            level_link_parents.append(torch.tensor([parents[i] for i in links],
+                                                   dtype=torch.long, device=dev))
+        start = end
+    T["levels"], T["level_parent"] = tuple(levels), tuple(level_parent)
+    T["level_links"], T["level_link_parents"] = tuple(level_links), tuple(level_link_parents)
+    # ancestor table: anc[j][k] = k in P^(j) = {j and its ancestors} (eq. 33); the Python
+    # tables serve code that torch.compile traces (no tensor data read there)
+    anc = [[False] * L for _ in range(L)]
+    for j in range(L):
+        k = j
+        while k >= 0:
+            anc[j][k] = True
+            k = parents[k]
+    T["ancestor_table"] = tuple(tuple(row) for row in anc)
+    T["ancestors"] = ancestors = torch.tensor(anc, dtype=torch.bool, device=dev)
+    T["anc_dof"] = anc_dof = ancestors[dl][:, dl]                   # link(c) in P^(link(r))
+    T["desc_dof"] = desc_dof = ancestors.T[dl][:, dl] & ~anc_dof    # link(c) strict descendant
+    # every DoF pair related (from the Python table: no tensor read, no graph break)
+    T["is_chain"] = all(anc[j][k] or anc[k][j] for j in dof_link for k in dof_link)
+    # the same per Jacobian column [theta | psi | psidot], (nv, 3 nv); desc as 0/1 weights
+    T["anc_cols"] = anc_dof.repeat(1, 3)
+    T["desc_cols"] = desc_dof.repeat(1, 3).to(dtype)
+    # joint-type groups for vectorised joint transforms
+    type_links, type_dofs = {}, {}
+    for t in JointType:
+        links = [i for i, tt in enumerate(joint_types) if tt == t]
+        if links:
+            type_links[t] = torch.tensor(links, dtype=torch.long, device=dev)
+            type_dofs[t] = torch.tensor([[v_start[i] + k for k in range(NV_OF[t])]
+                                         for i in links], dtype=torch.long, device=dev)
+    T["type_links"], T["type_dofs"] = type_links, type_dofs
+    # the joints with rotation-vector coordinates, one group per type (spherical, free):
+    # (type, dofs (n, nv_t)), the groups of the jet map and the manifold retraction
+    T["rotvec_groups"] = tuple((t, type_dofs[t]) for t in (JointType.SPHERICAL, JointType.FREE)
+                               if t in type_dofs)
+    perm = torch.cat(list(type_links.values()))
+    T["type_order_inv"] = torch.empty_like(perm)
+    T["type_order_inv"][perm] = torch.arange(L, device=dev)
+    return T
 
 
 class Model:
@@ -174,95 +297,17 @@ class Model:
     # --- derived integer tables ---------------------------------------------------------
 
     def _build_tables(self) -> None:
-        L, nv, dev, dt = self.n_links, self.nv, self.axis.device, self.axis.dtype
-        dof_link, K = [], torch.zeros(nv, 6, dtype=dt, device=dev)
-        for i, (t, s) in enumerate(zip(self.joint_types, self.v_start)):
-            dof_link += [i] * NV_OF[t]
-            if t == JointType.REVOLUTE:
-                K[s, 3:] = self.axis[i]
-            elif t == JointType.PRISMATIC:
-                K[s, :3] = self.axis[i]
-            elif t == JointType.SPHERICAL:
-                K[s:s + 3, 3:] = torch.eye(3, dtype=dt, device=dev)
-            else:
-                K[s:s + 6] = torch.eye(6, dtype=dt, device=dev)
-        self.dof_link = torch.tensor(dof_link, dtype=torch.long, device=dev)
-        self.K_dof = K
+        """The index tables of the structure (shared, cached per structure, device and dtype:
+        :func:`_structure_tables`) and the joint screws ``K_dof``, ``K_full`` from ``axis``."""
+        tables = _structure_tables(self.parents, self.joint_types, self.axis.device,
+                                   self.axis.dtype)
+        vars(self).update({k: v for k, v in tables.items() if not k.startswith("_")})
+        # K_dof (nv, 6): [axis; 0] (prismatic) or [0; axis] (revolute) of the DoF's link, plus
+        # the unit columns of the spherical and free joints (exact: products with 0/1 weights)
+        axes = self.axis.index_select(0, self.dof_link).repeat(1, 2)
+        self.K_dof = axes * tables["_K_weights"] + tables["_K_units"]
         # K_full (L*6, nv): the block matrix diag(K_i), so v_rel = (K_full @ psi).view(L, 6)
-        K_full = torch.zeros(L, 6, nv, dtype=dt, device=dev)
-        K_full[self.dof_link, :, torch.arange(nv, device=dev)] = K
-        self.K_full = K_full.reshape(L * 6, nv)
-        # tree levels: depth of each link; level order = links sorted by (depth, index)
-        depth = []
-        for par in self.parents:
-            depth.append(0 if par < 0 else depth[par] + 1)
-        self.depth = tuple(depth)
-        order = sorted(range(L), key=lambda i: (depth[i], i))
-        pos = {link: k for k, link in enumerate(order)}
-        self.level_order = torch.tensor(order, dtype=torch.long, device=dev)
-        self.level_order_inv = torch.tensor([pos[i] for i in range(L)], dtype=torch.long,
-                                            device=dev)
-        self.level_order_is_identity = order == list(range(L))
-        n_levels = max(depth) + 1
-        self.levels: list[tuple[int, int]] = []
-        self.level_parent: list[Tensor | None] = []
-        # per level, in model order: its links and their parents (None at the roots)
-        self.level_links: list[Tensor] = []
-        self.level_link_parents: list[Tensor | None] = []
-        start = 0
-        for d in range(n_levels):
-            links = [i for i in order if depth[i] == d]
-            end = start + len(links)
-            self.levels.append((start, end))
-            self.level_links.append(torch.tensor(links, dtype=torch.long, device=dev))
-            if d == 0:
-                self.level_parent.append(None)
-                self.level_link_parents.append(None)
-            else:
-                prev_start = self.levels[d - 1][0]
-                self.level_parent.append(torch.tensor(
-                    [pos[self.parents[i]] - prev_start for i in links], dtype=torch.long,
-                    device=dev))
-                self.level_link_parents.append(torch.tensor(
-                    [self.parents[i] for i in links], dtype=torch.long, device=dev))
-            start = end
-        # ancestor table: anc[j][k] = k in P^(j) = {j and its ancestors} (eq. 33); the Python
-        # tables serve code that torch.compile traces (no tensor data read there)
-        anc = [[False] * L for _ in range(L)]
-        for j in range(L):
-            k = j
-            while k >= 0:
-                anc[j][k] = True
-                k = self.parents[k]
-        self.ancestor_table = tuple(tuple(row) for row in anc)
-        self.ancestors = torch.tensor(anc, dtype=torch.bool, device=dev)
-        self.dof_link_list = tuple(dof_link)
-        dl = self.dof_link
-        self.anc_dof = self.ancestors[dl][:, dl]                  # link(c) in P^(link(r))
-        self.desc_dof = self.ancestors.T[dl][:, dl] & ~self.anc_dof  # link(c) strict descendant
-        # every DoF pair related (from the Python table: no tensor read, no graph break)
-        self.is_chain = all(anc[j][k] or anc[k][j] for j in dof_link for k in dof_link)
-        # the same per Jacobian column [theta | psi | psidot], (nv, 3 nv); desc as 0/1 weights
-        self.anc_cols = self.anc_dof.repeat(1, 3)
-        self.desc_cols = self.desc_dof.repeat(1, 3).to(dt)
-        # joint-type groups for vectorised joint transforms
-        self.type_links: dict[JointType, Tensor] = {}
-        self.type_dofs: dict[JointType, Tensor] = {}
-        for t in JointType:
-            links = [i for i, tt in enumerate(self.joint_types) if tt == t]
-            if links:
-                self.type_links[t] = torch.tensor(links, dtype=torch.long, device=dev)
-                self.type_dofs[t] = torch.tensor(
-                    [[self.v_start[i] + k for k in range(NV_OF[t])] for i in links],
-                    dtype=torch.long, device=dev)
-        # the joints with rotation-vector coordinates, one group per type (spherical, free):
-        # (type, dofs (n, nv_t)), the groups of the jet map and the manifold retraction
-        self.rotvec_groups = [(t, self.type_dofs[t]) for t in (JointType.SPHERICAL,
-                                                               JointType.FREE)
-                              if t in self.type_dofs]
-        perm = torch.cat(list(self.type_links.values()))
-        self.type_order_inv = torch.empty_like(perm)
-        self.type_order_inv[perm] = torch.arange(L, device=dev)
+        self.K_full = (tables["_dof_onehot"] * self.K_dof.T).reshape(self.n_links * 6, self.nv)
 
     # --- conveniences -------------------------------------------------------------------
 
