@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 from torch.autograd import gradcheck
-from torch.func import functional_call, jacfwd, jacrev, vmap
+from torch.func import functional_call, hessian, jacfwd, jacrev, vmap
 
 import torchcmtm as tc
 from torchcmtm.layers import (
@@ -240,9 +240,13 @@ def test_vmap_and_jacrev(coords):
     assert max(rel(a, b) for a, b in zip(jac, ref)) < 1e-12
     one = jacrev(layer, argnums=(0, 1, 2))(q[0], qd[0], qdd[0])
     assert max(rel(a, b[0]) for a, b in zip(one, ref)) < 1e-12
-    with pytest.raises(NotImplementedError, match="jvp"):
-        jacfwd(layer)(q[0], qd[0], qdd[0])
     assert rel(jacfwd(plain)(q[0], qd[0], qdd[0]), ref[0][0]) < 1e-12
+    # forward mode differentiates the plain forward (inside jacfwd nothing requires grad);
+    # forward over reverse meets the analytical backward's Function, which has no jvp
+    assert rel(jacfwd(layer)(q[0].clone().requires_grad_(True), qd[0], qdd[0]),
+               ref[0][0]) < 1e-12
+    with pytest.raises(NotImplementedError, match="jvp"):
+        hessian(lambda x: layer(x, qd[0], qdd[0]).sum())(q[0])
 
 
 def test_func_grad_over_parameters_and_vmap_over_masses():
@@ -347,17 +351,27 @@ def test_to_cuda_matches_cpu():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("make", [lambda m: InverseDynamics(m, analytical_grad=False),
+                                  lambda m: InverseDynamics(m),
+                                  lambda m: InverseDynamics(m, coords="q", return_wrenches=True),
                                   lambda m: TorqueJacobian(m),
                                   lambda m: ForwardKinematics(m)],
-                         ids=["inverse_dynamics_autograd", "torque_jacobian", "kinematics"])
-def test_layers_compile_to_one_graph(make):
+                         ids=["inverse_dynamics_autograd", "inverse_dynamics_analytical",
+                              "inverse_dynamics_q_wrenches", "torque_jacobian", "kinematics"])
+@pytest.mark.parametrize("requires_grad", [False, True], ids=["values", "grad"])
+def test_layers_compile_to_one_graph(make, requires_grad):
     """The layers rebuild their Model from the module's tensors in every forward; that build
-    reads no tensor data, so dynamo traces the whole forward as one graph."""
+    reads no tensor data, so dynamo traces the whole forward as one graph, with the analytical
+    backward's Function where the inputs require grad and without it where they do not."""
     layer = make(TREE)
-    x = state(TREE, (2,), seed=16)
+    x = state(TREE, (2,), seed=16, requires_grad=requires_grad)
     compiled = torch.compile(layer, backend="eager", fullgraph=True)
-    for a, b in zip(*(torch.utils._pytree.tree_leaves(f(*x)) for f in (compiled, layer))):
+    outs = [torch.utils._pytree.tree_leaves(f(*x)) for f in (compiled, layer)]
+    for a, b in zip(*outs):
         assert rel(a, b) < 1e-14                        # compile-path forms: rounding only
+    if requires_grad:
+        grads = [torch.autograd.grad(o[0].sum(), x, allow_unused=True) for o in outs]
+        for a, b in zip(*grads):
+            assert (a is None) == (b is None) and (a is None or rel(a, b) < 1e-13)
 
 
 def test_model_chain_flag_matches_its_dof_tables():

@@ -251,7 +251,9 @@ class InverseDynamicsFunction(torch.autograd.Function):
     drops), where the first-order backward starts; under ``create_graph`` the backward
     recomputes them from the inputs (:func:`_vjp_state`), all differentiable operations, so
     double backward (Hessians) works.
-    Reverse mode only: forward-mode AD (``torch.func.jvp``/``jacfwd``) is not implemented.
+    Reverse mode only: forward-mode AD (``torch.func.jvp``/``jacfwd``) is not implemented;
+    :func:`inverse_dynamics_ad` applies the Function only where a reverse-mode backward may
+    follow, and computes the plain forward otherwise.
     """
 
     generate_vmap_rule = True
@@ -325,8 +327,10 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
             the time derivatives of q (``qdot``, ``qddot``), converted by
             :func:`~torchcmtm.velocity_from_qdot`.
         return_wrenches: also return the joint wrenches ``f_joint (*B, L, 6)``.
-        analytical_grad: backward by :class:`InverseDynamicsFunction`; False: plain autograd
-            through the forward recursion (and forward-mode AD).
+        analytical_grad: backward by :class:`InverseDynamicsFunction` (applied where grad
+            mode is on and an input or model parameter requires grad; elsewhere the plain
+            forward runs, which forward-mode AD differentiates); False: plain autograd
+            through the forward recursion (also forward over reverse).
 
     Returns:
         ``tau (*B, nv)``, or ``(tau, f_joint)``; the values of
@@ -336,11 +340,22 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     _check_coords(coords)
     q, qd, qdd = _broadcast_state(model, q, qd, qdd)
     gravity = _gravity_tensor(model, gravity)
-    if not analytical_grad:
+    params = [getattr(model, n) for n in PARAMS]
+    if not analytical_grad or not _differentiated(q, qd, qdd, gravity, f_ext, *params):
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
     out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
-                                        gravity, f_ext, *(getattr(model, n) for n in PARAMS))
+                                        gravity, f_ext, *params)
     return out if return_wrenches else out[0]
+
+
+def _differentiated(*tensors: Tensor | None) -> bool:
+    """Whether a reverse-mode backward through a call on ``tensors`` may follow: grad mode is
+    on and one of them requires grad (as the inputs inside ``torch.func.grad``, ``vjp`` and
+    ``jacrev`` do).  Otherwise :func:`inverse_dynamics_ad` computes the forward alone, the
+    values of :class:`InverseDynamicsFunction`'s forward, which ``torch.compile`` traces as
+    one graph (dynamo does not trace that Function when no input requires grad) and forward
+    mode (``jacfwd``, ``jvp``) differentiates."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
 # --- modules -----------------------------------------------------------------------------------
@@ -357,7 +372,8 @@ class InverseDynamics(nn.Module):
 
     ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
     ``torch.func.vmap``, ``grad``, ``vjp``, ``jacrev`` (and ``functional_call``); forward
-    mode (``jacfwd``, ``jvp``) needs ``analytical_grad=False``.
+    mode (``jacfwd``, ``jvp``) differentiates the plain forward; forward over reverse
+    (``torch.func.hessian``) needs ``analytical_grad=False``.
     """
 
     def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
