@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from robots import build_torch, random_spec, random_state
@@ -221,6 +222,11 @@ def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     assert torch.equal(again, torch.tensor([0.0, 0.0, -9.81], dtype=torch_f64))
     assert _checks.as_vector("gravity", (0, 0, -9.81), model.to(torch.float32), 3).dtype \
         == torch.float32
+    idx = _checks.constant_tensor([2, 0], torch.long, torch.device("cpu"))
+    assert idx is _checks.constant_tensor((2, 0), torch.long, torch.device("cpu"))
+    assert idx.tolist() == [2, 0] and idx.dtype == torch.long
+    assert torch.equal(_checks.as_vector("gravity", np.array([0.0, 0.0, -9.81]), model, 3),
+                       first)
     per_sample = [[0.0, 0.0, -9.81], [0.5, 0.0, -9.0]]
     ref = tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.tensor(per_sample,
                                                                       dtype=torch_f64)).tau

@@ -8,6 +8,7 @@ checked and a ValueError names the offending argument.
 from __future__ import annotations
 
 import contextlib
+import numbers
 from collections.abc import Iterator
 
 import torch
@@ -66,7 +67,7 @@ def _tensor(name: str, x, model, n: int) -> Tensor:
 def as_vector(name: str, x, model, n: int) -> Tensor:
     """A tensor ``(*, n)`` in the model's dtype/device from a tensor or a sequence."""
     if not isinstance(x, Tensor):
-        x = _from_sequence(x, model.dtype, model.device)
+        x = constant_tensor(x, model.dtype, model.device)
     return _tensor(name, x, model, n)
 
 
@@ -74,21 +75,25 @@ _SEQUENCES: dict = {}
 _MAX_SEQUENCES = 64
 
 
-def _from_sequence(x, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``torch.as_tensor(x)``; a flat sequence of numbers (a default such as the gravity
-    tuple) is converted once per dtype and device and cached: on a GPU every conversion is a
-    host-to-device copy that synchronises.  The cached tensors are shared (callers must not
-    write into them) and made outside inference mode, as the structure constants are."""
+def constant_tensor(x, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``torch.as_tensor(x, dtype=dtype, device=device)``; a flat sequence of Python numbers
+    (a default such as the gravity tuple, an index list) is converted once per dtype and
+    device and cached: on a GPU every conversion is a host-to-device copy that synchronises.
+    The cached tensors are shared (callers must not write into them) and made outside
+    inference mode, as the structure constants are."""
     if torch.compiler.is_compiling():
         return torch.as_tensor(x, dtype=dtype, device=device)
     try:
-        key = (tuple(float(v) for v in x), dtype, device)
-    except (TypeError, ValueError):             # nested, or not numbers: no cache
-        return torch.as_tensor(x, dtype=dtype, device=device)
+        values = tuple(x)
+    except TypeError:
+        values = None
+    if values is None or not all(isinstance(v, numbers.Number) for v in values):
+        return torch.as_tensor(x, dtype=dtype, device=device)   # nested, or not numbers
+    key = (values, dtype, device)
     t = _SEQUENCES.get(key)
     if t is None:
         with torch.inference_mode(False):
-            t = torch.tensor(key[0], dtype=dtype, device=device)
+            t = torch.tensor(values, dtype=dtype, device=device)
         if len(_SEQUENCES) >= _MAX_SEQUENCES:
             del _SEQUENCES[next(iter(_SEQUENCES))]
         _SEQUENCES[key] = t

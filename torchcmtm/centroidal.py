@@ -48,7 +48,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_state
+from ._checks import as_state, constant_tensor
 from .dynamics import world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
@@ -111,8 +111,8 @@ def _com_cross(x: Tensor, J: Tensor) -> Tensor:
 
 
 def _roots(model: Model) -> Tensor:
-    return torch.tensor([i for i, par in enumerate(model.parents) if par < 0],
-                        dtype=torch.long, device=model.device)
+    return constant_tensor([i for i, par in enumerate(model.parents) if par < 0], torch.long,
+                           model.device)
 
 
 class _Parts(NamedTuple):
@@ -230,8 +230,8 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     P = _parts(model, q, qd, qdd, derivatives=True)
     cen, a = P.centroidal, P.a
     L = model.n_links                                                # a root's parent: row L
-    par = torch.tensor([L if model.parents[j] < 0 else model.parents[j]
-                        for j in model.dof_link_list], dtype=torch.long, device=model.device)
+    par = constant_tensor([L if model.parents[j] < 0 else model.parents[j]
+                           for j in model.dof_link_list], torch.long, model.device)
     zero6 = torch.zeros_like(P.nu[..., :1, :])
     nu_p = torch.cat((P.nu, zero6), -2).index_select(-2, par)        # the parents', zero at roots
     alpha_p = torch.cat((P.alpha, zero6), -2).index_select(-2, par)

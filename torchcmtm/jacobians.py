@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from ._batching import default_chunk, in_chunks, under_func_transform
-from ._checks import as_state, as_vector
+from ._checks import as_state, as_vector, constant_tensor
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext
 from .kinematics import (
@@ -374,7 +374,7 @@ def _link_selection(model: Model, links) -> Tensor:
     bad = [i for i in idx if not 0 <= i < model.n_links]
     if bad:
         raise IndexError(f"links: indices {bad} out of range for {model.n_links} links")
-    return torch.tensor(idx, dtype=torch.long, device=model.device)
+    return constant_tensor(idx, torch.long, model.device)
 
 
 def _check_coords(coords: str) -> None:
@@ -753,7 +753,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     if rows is not None:
         joints = [rows] if isinstance(rows, (int, str)) else list(rows)
         dofs = [d for j in joints for d in model.joint_dofs(j)]
-        r = torch.tensor(dofs, dtype=torch.long, device=model.device)
+        r = constant_tensor(dofs, torch.long, model.device)
         anc, desc = anc[r], None if desc is None else desc[r]
     n_r = model.nv if r is None else r.numel()
 

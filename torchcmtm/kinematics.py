@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from ._batching import under_func_transform
-from ._checks import as_state, as_vector
+from ._checks import as_state, as_vector, constant_tensor
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
 
@@ -335,8 +335,8 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameM
     Rf = torch.stack([f.R for f in fr]).to(dt)
     pf = torch.stack([f.p for f in fr]).to(dt)
     batch = kin.R.shape[:-3]
-    links = torch.tensor([max(f.link, 0) for f in fr], dtype=torch.long, device=dev)
-    on_world = torch.tensor([f.link < 0 for f in fr], device=dev)
+    links = constant_tensor([max(f.link, 0) for f in fr], torch.long, dev)
+    on_world = constant_tensor([f.link < 0 for f in fr], torch.bool, dev)
     eye = torch.eye(3, dtype=dt, device=dev)
     Rl = torch.where(on_world[:, None, None], eye, kin.R.index_select(-3, links))
     pl = torch.where(on_world[:, None], 0.0, kin.p.index_select(-2, links))
