@@ -1,0 +1,121 @@
+"""Warm calls neither convert Python data to tensors nor read tensor data on the host.
+
+On a GPU, ``torch.tensor(list, device="cuda")`` is a host-to-device copy that synchronises,
+and ``item``/``tolist``/``bool`` of a tensor wait for the device: either, once per call,
+serialises the host with the GPU.  This CPU-side check records them (a
+:class:`~torch.overrides.TorchFunctionMode` sees factory functions and tensor methods) in
+the second call of each public function and layer, after caches are warm.  Not seen here:
+synchronisations inside an operator, such as ``torch.linalg.solve``'s error check in
+``forward_dynamics_derivatives``.
+"""
+
+from __future__ import annotations
+
+import traceback
+from collections import Counter
+
+import pytest
+import torch
+from robots import build_torch, random_spec
+from torch.overrides import TorchFunctionMode
+
+import torchcmtm as tc
+
+F64 = torch.float64
+# host reads of tensor data, and conversions of Python data to tensors
+WATCHED = {"item", "tolist", "__bool__", "__int__", "__float__", "__index__", "numpy", "cpu",
+           "nonzero", "tensor", "as_tensor"}
+
+
+class HostTraffic(TorchFunctionMode):
+    """Records the watched calls made within the context, with the library line making them."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: Counter = Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", "")
+        if name in WATCHED:
+            lib = [f for f in traceback.extract_stack()[:-1] if "torchcmtm" in f.filename]
+            self.calls[(name, f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}"
+                        if lib else "test")] += 1
+        return func(*args, **(kwargs or {}))
+
+
+MODEL = build_torch(random_spec(["free", "revolute", "spherical", "prismatic", "revolute",
+                                 "revolute"], [-1, 0, 1, 0, 3, 3], seed=3))
+B = 3
+
+
+def _state():
+    g = torch.Generator().manual_seed(4)
+    return tuple(0.3 * torch.randn(B, MODEL.nv, generator=g, dtype=F64) for _ in range(4))
+
+
+def _cases():
+    m = MODEL
+    q, qd, qdd, tau = _state()
+    frames = list(m.frames)[:2]
+    qg = q.clone().requires_grad_(True)
+
+    def backward(out):
+        return torch.autograd.grad((out[0] if isinstance(out, tuple) else out).sum(), qg)
+
+    layer_id = tc.InverseDynamics(m)
+    layer_idq = tc.InverseDynamics(m, coords="q", return_wrenches=True)
+    learnable = tc.InverseDynamics(tc.ModelModule(m, learnable=("mass", "com")))
+    layer_J, layer_Jq = tc.TorqueJacobian(m), tc.TorqueJacobian(m, coords="q", rows=[1])
+    layer_fk, layer_fd = tc.ForwardKinematics(m, frames), tc.ForwardDynamics(m)
+    return {
+        "inverse_dynamics": lambda: tc.inverse_dynamics(m, q, qd, qdd),
+        "frame_motion": lambda: tc.frame_motion(m, tc.forward_kinematics(m, q, qd, qdd),
+                                                frames),
+        "torque_jacobian": lambda: tc.torque_jacobian(m, q, qd, qdd),
+        "torque_jacobian_q_rows": lambda: tc.torque_jacobian(m, q, qd, qdd, coords="q",
+                                                             rows=[m.joint_names[0], 2]),
+        "joint_wrench_jacobian": lambda: tc.joint_wrench_jacobian(m, q, qd, qdd),
+        "link_motion_jacobian": lambda: tc.link_motion_jacobian(m, q, qd, qdd, links=[1, 4]),
+        "link_force_jacobian": lambda: tc.link_force_jacobian(m, q, qd, qdd),
+        "torque_vjp": lambda: tc.torque_vjp(m, q, qd, qdd, tau),
+        "coordinate_jet": lambda: tc.coordinate_jet(m, q, qd, qdd),
+        "forward_dynamics_derivatives_q": lambda: tc.forward_dynamics_derivatives(
+            m, q, qd, tau, coords="q"),
+        "rollout": lambda: tc.rollout(m, q, qd, tau[:, None].expand(B, 3, m.nv), 0.01),
+        "centroidal_derivatives": lambda: tc.centroidal_derivatives(m, q, qd, qdd),
+        "com_jacobian": lambda: tc.com_jacobian(m, q),
+        "joint_wrench_regressor": lambda: tc.joint_wrench_regressor(m, q, qd, qdd),
+        "InverseDynamics_backward": lambda: backward(layer_id(qg, qd, qdd)),
+        "InverseDynamics_q_wrenches_backward": lambda: backward(layer_idq(qg, qd, qdd)),
+        "InverseDynamics_learnable_backward": lambda: torch.autograd.grad(
+            learnable(qg, qd, qdd).sum(), [qg, *learnable.parameters()]),
+        "InverseDynamics_values": lambda: layer_id(q, qd, qdd),
+        "TorqueJacobian": lambda: (layer_J(q, qd, qdd), layer_Jq(q, qd, qdd)),
+        "ForwardKinematics": lambda: layer_fk(q),
+        "ForwardDynamics_backward": lambda: backward(layer_fd(qg, qd, tau)),
+    }
+
+
+CASES = _cases()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_warm_calls_make_no_host_transfers(name):
+    call = CASES[name]
+    call()                                                    # fills the caches
+    traffic = HostTraffic()
+    with traffic:
+        call()
+    assert not traffic.calls, dict(traffic.calls)
+
+
+def test_the_probe_sees_conversions_and_host_reads():
+    traffic = HostTraffic()
+    with traffic:
+        x = torch.tensor([1.0, 2.0])
+        torch.as_tensor((1.0,))
+        x.sum().item()
+        x.tolist()
+        bool(x[0])
+    assert {name for name, _ in traffic.calls} == {"tensor", "as_tensor", "item", "tolist",
+                                                    "__bool__"}
