@@ -10,6 +10,7 @@ import torch
 from robots import build_torch, random_spec, random_state
 
 import torchcmtm as tc
+from torchcmtm._cache import SharedCache
 from torchcmtm.spatial import so3_exp, so3_right_jacobian
 
 torch_f64 = torch.float64
@@ -212,11 +213,11 @@ def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     give the results of the equivalent tensor."""
     from torchcmtm import _checks
 
-    monkeypatch.setattr(_checks, "_SEQUENCES", {})
+    monkeypatch.setattr(_checks, "_SEQUENCES", SharedCache(64))
     model = mixed_tree()
     q, qd, qdd = random_state(model, seed=31, batch=(2,))
     with torch.inference_mode():
-        first = _checks.as_vector("gravity", (0, 0, -9.81), model, 3)
+        first = _checks.as_vector("gravity", (0.0, 0.0, -9.81), model, 3)
     again = _checks.as_vector("gravity", [0.0, 0.0, -9.81], model, 3)
     assert again is first and not again.is_inference()
     assert torch.equal(again, torch.tensor([0.0, 0.0, -9.81], dtype=torch_f64))
@@ -227,6 +228,13 @@ def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     assert idx.tolist() == [2, 0] and idx.dtype == torch.long
     assert torch.equal(_checks.as_vector("gravity", np.array([0.0, 0.0, -9.81]), model, 3),
                        first)
+    # keys tell -0.0 from 0.0; what torch.as_tensor refuses stays refused
+    signed = _checks.as_vector("gravity", (-0.0, 0.0, -9.81), model, 3)
+    assert torch.signbit(signed).tolist() == [True, False, True]
+    assert not torch.signbit(_checks.as_vector("gravity", (0.0, 0.0, -9.81), model, 3)[0])
+    for bad in ({0.0, 1.0, -9.81}, (1 + 0j, 0, 0)):
+        with pytest.raises(TypeError):
+            _checks.as_vector("gravity", bad, model, 3)
     per_sample = [[0.0, 0.0, -9.81], [0.5, 0.0, -9.0]]
     ref = tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.tensor(per_sample,
                                                                       dtype=torch_f64)).tau

@@ -7,9 +7,10 @@ import copy
 import pytest
 import torch
 from torch.autograd import gradcheck
-from torch.func import functional_call, hessian, jacfwd, jacrev, vmap
+from torch.func import functional_call, grad, hessian, jacfwd, jacrev, vmap
 
 import torchcmtm as tc
+from torchcmtm._cache import SharedCache
 from torchcmtm.layers import (
     ForwardKinematics,
     InverseDynamics,
@@ -249,6 +250,41 @@ def test_vmap_and_jacrev(coords):
         hessian(lambda x: layer(x, qd[0], qdd[0]).sum())(q[0])
 
 
+def test_caches_first_filled_inside_transforms_keep_plain_tensors(monkeypatch):
+    """A layer meeting a new dtype (or device) first inside ``vmap(grad)`` / ``vmap(jacrev)``
+    must not cache tables made at the transform's level (wrapped tensors) for the
+    Function's forward, which runs below it, or for later calls."""
+    caches = {(tc.model, "_STRUCTURES"): 256, (tc._checks, "_SEQUENCES"): 64,
+              (tc.spatial, "_CONSTANTS"): 1024}
+    for (module, name), size in caches.items():
+        monkeypatch.setattr(module, name, SharedCache(size))
+    q, qd, qdd = (x.float() for x in state(TREE, (3,), seed=19))
+    robot = ModelModule(TREE, learnable=("mass",)).to(torch.float32)
+    layer, plain = InverseDynamics(robot), InverseDynamics(robot, analytical_grad=False)
+    g, g_ref = (vmap(grad(lambda x, a, b, f=f: f(x, a, b).sum()))(q, qd, qdd)
+                for f in (layer, plain))
+    J, J_ref = (vmap(jacrev(f))(q, qd, qdd) for f in (layer, plain))
+    assert rel(g, g_ref) < 1e-5 and rel(J, J_ref) < 1e-5
+    # a forward-over-reverse transform first meeting a gravity value, then reverse mode
+    moon, model = (0.0, 0.0, -1.62), robot.model()
+    hessian(lambda x: tc.inverse_dynamics(model, x, qd[0], qdd[0], moon).tau.sum())(q[0])
+    g, g_ref = (vmap(grad(lambda x, a, b, ad=ad: tc.inverse_dynamics_ad(
+        model, x, a, b, moon, analytical_grad=ad).sum()))(q, qd, qdd) for ad in (True, False))
+    assert rel(g, g_ref) < 1e-5
+    for (module, name) in caches:
+        for key, value in getattr(module, name).items():
+            leaves = value.values() if isinstance(value, dict) else [value]
+            for t in torch.utils._pytree.tree_leaves(list(leaves)):
+                if isinstance(t, torch.Tensor):
+                    assert not torch._C._functorch.is_functorch_wrapped_tensor(t), key
+
+
+def test_non_tensor_f_ext_is_refused_by_the_layer_path():
+    q, qd, qdd = state(TREE, (2,), seed=20)
+    with pytest.raises(ValueError, match="f_ext must be a tensor"):
+        tc.inverse_dynamics_ad(TREE, q, qd, qdd, f_ext=[[0.0] * 6] * TREE.n_links)
+
+
 def test_func_grad_over_parameters_and_vmap_over_masses():
     robot = ModelModule(TREE, learnable=("mass", "com"))
     q, qd, qdd = state(TREE, (2,), seed=10)
@@ -384,7 +420,7 @@ def test_constants_first_made_in_inference_mode_serve_autograd(monkeypatch):
     """A first call under ``torch.inference_mode()`` must not leave inference tensors in the
     structure-constant cache (float32: the cached copy is a new tensor) for later calls
     that autograd records."""
-    monkeypatch.setattr(tc.spatial, "_CONSTANTS", {})
+    monkeypatch.setattr(tc.spatial, "_CONSTANTS", SharedCache(1024))
     model = TREE.to(dtype=torch.float32)
     q, qd, qdd = (x.float() for x in state(TREE, (3,), seed=18))
     with torch.inference_mode():

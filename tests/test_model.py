@@ -14,6 +14,7 @@ import torch
 
 import torchcmtm.model as model_module
 from torchcmtm import JointType, Model, ModelBuilder, forward_kinematics, inverse_dynamics
+from torchcmtm._cache import SharedCache
 from torchcmtm.urdf import URDFError
 
 F64 = torch.float64
@@ -523,7 +524,7 @@ def test_index_tables_first_made_in_inference_mode_serve_autograd(monkeypatch):
     q, qd, qdd = rb.random_state(model, seed=22)
     q = q.requires_grad_(True)
     (expected,) = torch.autograd.grad(inverse_dynamics(model, q, qd, qdd).tau.sum(), q)
-    monkeypatch.setattr(model_module, "_STRUCTURES", {})
+    monkeypatch.setattr(model_module, "_STRUCTURES", SharedCache(256))
     with torch.inference_mode():
         model.rebuilt()
     later = model.rebuilt()
@@ -533,9 +534,8 @@ def test_index_tables_first_made_in_inference_mode_serve_autograd(monkeypatch):
 
 
 def test_structure_table_cache_is_bounded(monkeypatch):
-    monkeypatch.setattr(model_module, "_STRUCTURES", {})
-    monkeypatch.setattr(model_module, "_MAX_STRUCTURES", 2)
+    monkeypatch.setattr(model_module, "_STRUCTURES", SharedCache(2))
     models = [rb.torch_model(name).rebuilt() for name in ("ur5", "panda", "solo12")]
     assert len(model_module._STRUCTURES) == 2
-    keys = list(model_module._STRUCTURES)
+    keys = [key for key, _ in model_module._STRUCTURES.items()]
     assert [k[0] for k in keys] == [m.parents for m in models[1:]]

@@ -8,11 +8,12 @@ checked and a ValueError names the offending argument.
 from __future__ import annotations
 
 import contextlib
-import numbers
 from collections.abc import Iterator
 
 import torch
 from torch import Tensor
+
+from ._cache import SharedCache
 
 _CHECK_FINITE = [False]
 
@@ -71,30 +72,17 @@ def as_vector(name: str, x, model, n: int) -> Tensor:
     return _tensor(name, x, model, n)
 
 
-_SEQUENCES: dict = {}
-_MAX_SEQUENCES = 64
+_SEQUENCES = SharedCache(64)
 
 
 def constant_tensor(x, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``torch.as_tensor(x, dtype=dtype, device=device)``; a flat sequence of Python numbers
-    (a default such as the gravity tuple, an index list) is converted once per dtype and
-    device and cached: on a GPU every conversion is a host-to-device copy that synchronises.
-    The cached tensors are shared (callers must not write into them) and made outside
-    inference mode, as the structure constants are."""
-    if torch.compiler.is_compiling():
+    """``torch.as_tensor(x, dtype=dtype, device=device)``; a list or tuple of Python ints,
+    floats or bools (a default such as the gravity tuple, an index list) is converted once
+    per dtype and device and cached (:class:`~torchcmtm._cache.SharedCache`): on a GPU every
+    conversion is a host-to-device copy that synchronises.  The key holds each value's type
+    and ``repr`` (so 0.0 and -0.0 differ).  The cached tensors are shared: callers must not
+    write into them."""
+    if not (isinstance(x, (list, tuple)) and all(type(v) in (int, float, bool) for v in x)):
         return torch.as_tensor(x, dtype=dtype, device=device)
-    try:
-        values = tuple(x)
-    except TypeError:
-        values = None
-    if values is None or not all(isinstance(v, numbers.Number) for v in values):
-        return torch.as_tensor(x, dtype=dtype, device=device)   # nested, or not numbers
-    key = (values, dtype, device)
-    t = _SEQUENCES.get(key)
-    if t is None:
-        with torch.inference_mode(False):
-            t = torch.tensor(values, dtype=dtype, device=device)
-        if len(_SEQUENCES) >= _MAX_SEQUENCES:
-            del _SEQUENCES[next(iter(_SEQUENCES))]
-        _SEQUENCES[key] = t
-    return t
+    key = (tuple((type(v), repr(v)) for v in x), dtype, device)
+    return _SEQUENCES.get(key, lambda: torch.tensor(x, dtype=dtype, device=device))

@@ -348,14 +348,15 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     return out if return_wrenches else out[0]
 
 
-def _differentiated(*tensors: Tensor | None) -> bool:
+def _differentiated(*tensors) -> bool:
     """Whether a reverse-mode backward through a call on ``tensors`` may follow: grad mode is
     on and one of them requires grad (as the inputs inside ``torch.func.grad``, ``vjp`` and
     ``jacrev`` do).  Otherwise :func:`inverse_dynamics_ad` computes the forward alone, the
     values of :class:`InverseDynamicsFunction`'s forward, which ``torch.compile`` traces as
     one graph (dynamo does not trace that Function when no input requires grad) and forward
     mode (``jacfwd``, ``jvp``) differentiates."""
-    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+    return torch.is_grad_enabled() and any(isinstance(t, Tensor) and t.requires_grad
+                                           for t in tensors)
 
 
 # --- modules -----------------------------------------------------------------------------------

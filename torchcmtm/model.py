@@ -38,6 +38,7 @@ from enum import IntEnum
 import torch
 from torch import Tensor
 
+from ._cache import SharedCache
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -96,29 +97,17 @@ def rpy_to_matrix(rpy: Sequence[float]) -> Tensor:
     )
 
 
-_STRUCTURES: dict = {}
-_MAX_STRUCTURES = 256
+_STRUCTURES = SharedCache(256)
 
 
 def _structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
                       device: torch.device, dtype: torch.dtype) -> dict:
-    """The index tables of a tree, cached: every Model of one structure, device and dtype
-    shares them (a layer rebuilds its Model in every forward, and a rebuild then costs no
-    table construction, nor, on a GPU, host-to-device copies).  The cached tensors are made
-    outside inference mode, so that autograd-recorded calls may save them.  Under
-    ``torch.compile`` the tables are built afresh (constants of the graph; the cache is not
-    touched while tracing).  Read-only: the tuples and tensors are shared."""
-    if torch.compiler.is_compiling():
-        return _build_structure_tables(parents, joint_types, device, dtype)
-    key = (parents, joint_types, device, dtype)
-    tables = _STRUCTURES.get(key)
-    if tables is None:
-        with torch.inference_mode(False):
-            tables = _build_structure_tables(parents, joint_types, device, dtype)
-        if len(_STRUCTURES) >= _MAX_STRUCTURES:
-            del _STRUCTURES[next(iter(_STRUCTURES))]
-        _STRUCTURES[key] = tables
-    return tables
+    """The index tables of a tree, cached (:class:`~torchcmtm._cache.SharedCache`): every
+    Model of one structure, device and dtype shares them (a layer rebuilds its Model in every
+    forward, and a rebuild then costs no table construction, nor, on a GPU, host-to-device
+    copies).  Read-only: the tuples, dicts and tensors are shared."""
+    return _STRUCTURES.get((parents, joint_types, device, dtype),
+                           lambda: _build_structure_tables(parents, joint_types, device, dtype))
 
 
 def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
@@ -236,6 +225,9 @@ class Model:
         nq, nv: sizes of q and v (equal here).
         v_start: first DoF index of each link; dof_link (nv,): link of each DoF.
         K_dof (nv, 6): the column of K_i (eq. 35) of each DoF in its link frame.
+
+    The other index tables (levels, ancestors, type groups, ...) are shared by the models of
+    one structure, device and dtype (:func:`_structure_tables`): read-only.
     """
 
     def __init__(

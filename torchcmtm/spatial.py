@@ -29,6 +29,8 @@ import math
 import torch
 from torch import Tensor
 
+from ._cache import SharedCache
+
 # Coefficient series of the SO(3) maps are used for theta^2 below this value; above it the
 # closed forms have no harmful cancellation.  14 terms make the series exact in float64 there.
 _SERIES_THRESHOLD = 2.0
@@ -66,23 +68,16 @@ for _k in range(9):
 _MOTION, _FORCE = _MOTION.reshape(6, 36), _FORCE.reshape(6, 36)
 _INERTIA = _INERTIA.reshape(13, 36)
 _STRUCTURE = {"_SKEW": _SKEW, "_MOTION": _MOTION, "_FORCE": _FORCE, "_INERTIA": _INERTIA}
-_CONSTANTS: dict = {}
+_CONSTANTS = SharedCache(1024)
 
 
 def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
     """A structure tensor of ``table`` (default: this module's) in the dtype and device of
-    ``like`` (cached; under ``torch.compile`` a constant of the graph, so that tracing does
-    not break here).  The cached copy is made outside inference mode: a first call under
-    ``torch.inference_mode()`` would otherwise cache an inference tensor, which later
-    autograd-recorded calls could not save for backward."""
+    ``like``, cached (:class:`~torchcmtm._cache.SharedCache`: under ``torch.compile`` a
+    constant of the graph, so that tracing does not break here)."""
     table = _STRUCTURE if table is None else table
-    if torch.compiler.is_compiling():
-        return table[name].to(dtype=like.dtype, device=like.device)
-    key = (id(table), name, like.dtype, like.device)
-    if key not in _CONSTANTS:
-        with torch.inference_mode(False):
-            _CONSTANTS[key] = table[name].to(dtype=like.dtype, device=like.device)
-    return _CONSTANTS[key]
+    return _CONSTANTS.get((id(table), name, like.dtype, like.device),
+                          lambda: table[name].to(dtype=like.dtype, device=like.device))
 
 
 def mm(a: Tensor, b: Tensor) -> Tensor:

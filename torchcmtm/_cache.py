@@ -1,0 +1,62 @@
+"""Caches of tensors shared by every call: structure tables, constants, converted sequences.
+
+A cached tensor is built once and then read by calls in any autograd or transform context,
+so it must be a plain tensor.  It is built outside inference mode (an inference tensor could
+not be saved for backward), and never inside a ``torch.func`` transform (tensors made there
+are wrapped at the transform's level and must not outlive it): a miss there builds the
+value for the call alone.  While ``torch.compile`` traces, or under a dispatch mode such as
+``FakeTensorMode``, the cache is not read either (the value is built afresh: a constant of
+the graph, a fake tensor).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Hashable
+from typing import Any
+
+import torch
+
+
+def under_func_transform() -> bool:
+    """Whether a ``torch.func`` transform (vmap, jacfwd, jacrev, ...) is tracing the call."""
+    return torch._C._functorch.peek_interpreter_stack() is not None
+
+
+def _traced() -> bool:
+    """Whether torch.compile traces the call or a dispatch mode (fake tensors) is active."""
+    return torch.compiler.is_compiling() or torch._C._len_torch_dispatch_stack() > 0
+
+
+class SharedCache:
+    """A bounded map ``key -> value`` (oldest entries evicted first) whose values are built
+    by ``build()`` on a miss and stored where the module doc allows.  Values are shared by
+    all callers, who must not write into them."""
+
+    def __init__(self, max_size: int):
+        self.max_size = max_size
+        self._entries: dict = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: Hashable, build: Callable[[], Any]) -> Any:
+        if _traced():
+            return build()
+        value = self._entries.get(key)
+        if value is not None:
+            return value
+        if under_func_transform():
+            return build()
+        with torch.inference_mode(False):
+            value = build()
+        with self._lock:
+            while len(self._entries) >= self.max_size:
+                del self._entries[next(iter(self._entries))]
+            self._entries[key] = value
+        return value
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def items(self) -> list:
+        """The entries, oldest first."""
+        return list(self._entries.items())
