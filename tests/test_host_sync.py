@@ -2,11 +2,12 @@
 
 On a GPU, ``torch.tensor(list, device="cuda")`` is a host-to-device copy that synchronises,
 and ``item``/``tolist``/``bool`` of a tensor wait for the device: either, once per call,
-serialises the host with the GPU.  This CPU-side check records them (a
-:class:`~torch.overrides.TorchFunctionMode` sees factory functions and tensor methods) in
-the second call of each public function and layer, after caches are warm.  Not seen here:
-synchronisations inside an operator, such as ``torch.linalg.solve``'s error check in
-``forward_dynamics_derivatives``.
+serialises the host with the GPU.  This CPU-side check records them, and ``Tensor.to`` calls
+that name a device (copies between devices where the tensor lives elsewhere), in the second
+call of each public function and layer, after caches are warm (a
+:class:`~torch.overrides.TorchFunctionMode` sees factory functions and tensor methods).  Not
+seen here: synchronisations inside an operator, such as ``torch.linalg.solve``'s error check
+in ``forward_dynamics_derivatives``.
 """
 
 from __future__ import annotations
@@ -22,9 +23,16 @@ from torch.overrides import TorchFunctionMode
 import torchcmtm as tc
 
 F64 = torch.float64
-# host reads of tensor data, and conversions of Python data to tensors
+# host reads of tensor data, conversions of Python data to tensors, and copies between devices
+# (``to`` with a device, ``cuda``)
 WATCHED = {"item", "tolist", "__bool__", "__int__", "__float__", "__index__", "numpy", "cpu",
-           "nonzero", "tensor", "as_tensor"}
+           "nonzero", "tensor", "as_tensor", "cuda"}
+
+
+def _moves(name: str, args, kwargs) -> bool:
+    """Whether a ``Tensor.to`` call names a device."""
+    return name == "to" and ("device" in kwargs or any(
+        isinstance(a, (torch.device, str)) for a in args[1:]))
 
 
 class HostTraffic(TorchFunctionMode):
@@ -35,12 +43,12 @@ class HostTraffic(TorchFunctionMode):
         self.calls: Counter = Counter()
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
-        name = getattr(func, "__name__", "")
-        if name in WATCHED:
+        name, kwargs = getattr(func, "__name__", ""), kwargs or {}
+        if name in WATCHED or _moves(name, args, kwargs):
             lib = [f for f in traceback.extract_stack()[:-1] if "torchcmtm" in f.filename]
             self.calls[(name, f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}"
                         if lib else "test")] += 1
-        return func(*args, **(kwargs or {}))
+        return func(*args, **kwargs)
 
 
 MODEL = build_torch(random_spec(["free", "revolute", "spherical", "prismatic", "revolute",
@@ -117,5 +125,7 @@ def test_the_probe_sees_conversions_and_host_reads():
         x.sum().item()
         x.tolist()
         bool(x[0])
+        x.to("cpu")
+        x.to(torch.float32)
     assert {name for name, _ in traffic.calls} == {"tensor", "as_tensor", "item", "tolist",
-                                                    "__bool__"}
+                                                    "__bool__", "to"}
