@@ -56,14 +56,11 @@ MODEL = build_torch(random_spec(["free", "revolute", "spherical", "prismatic", "
 B = 3
 
 
-def _state():
+def _cases(m):
+    """The calls checked, on the device of the model ``m``."""
     g = torch.Generator().manual_seed(4)
-    return tuple(0.3 * torch.randn(B, MODEL.nv, generator=g, dtype=F64) for _ in range(4))
-
-
-def _cases():
-    m = MODEL
-    q, qd, qdd, tau = _state()
+    q, qd, qdd, tau = (0.3 * torch.randn(B, m.nv, generator=g, dtype=F64).to(m.device)
+                       for _ in range(4))
     frames = list(m.frames)[:2]
     qg = q.clone().requires_grad_(True)
 
@@ -104,7 +101,9 @@ def _cases():
     }
 
 
-CASES = _cases()
+CASES = _cases(MODEL)
+# synchronises inside an operator: the error check of torch.linalg.solve
+SOLVE_SYNC = {"forward_dynamics_derivatives_q"}
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -115,6 +114,26 @@ def test_warm_calls_make_no_host_transfers(name):
     with traffic:
         call()
     assert not traffic.calls, dict(traffic.calls)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_warm_cuda_calls_do_not_synchronise():
+    """On a GPU: CUDA's own synchronisation check, which also sees syncs inside operators,
+    for every case but those known to synchronise."""
+    failed = {}
+    for name, call in _cases(MODEL.to(device="cuda")).items():
+        if name in SOLVE_SYNC:
+            continue
+        call()
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            call()
+        except RuntimeError as e:
+            failed[name] = str(e).splitlines()[0]
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    assert not failed, failed
 
 
 def test_the_probe_sees_conversions_and_host_reads():
