@@ -5,9 +5,10 @@ and ``item``/``tolist``/``bool`` of a tensor wait for the device: either, once p
 serialises the host with the GPU.  This CPU-side check records them, and ``Tensor.to`` calls
 that name a device (copies between devices where the tensor lives elsewhere), in the second
 call of each public function and layer, after caches are warm (a
-:class:`~torch.overrides.TorchFunctionMode` sees factory functions and tensor methods).  Not
-seen here: synchronisations inside an operator, such as ``torch.linalg.solve``'s error check
-in ``forward_dynamics_derivatives``.
+:class:`~torch.overrides.TorchFunctionMode` sees factory functions and tensor methods).
+Synchronisations inside an operator (e.g. the error check of ``torch.linalg.solve``, which the
+library does not call) are not seen here; on a GPU, ``torch.cuda.set_sync_debug_mode`` sees
+them too.
 """
 
 from __future__ import annotations
@@ -102,8 +103,6 @@ def _cases(m):
 
 
 CASES = _cases(MODEL)
-# synchronises inside an operator: the error check of torch.linalg.solve
-SOLVE_SYNC = {"forward_dynamics_derivatives_q"}
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -118,12 +117,9 @@ def test_warm_calls_make_no_host_transfers(name):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_warm_cuda_calls_do_not_synchronise():
-    """On a GPU: CUDA's own synchronisation check, which also sees syncs inside operators,
-    for every case but those known to synchronise."""
+    """On a GPU: CUDA's own synchronisation check, which also sees syncs inside operators."""
     failed = {}
     for name, call in _cases(MODEL.to(device="cuda")).items():
-        if name in SOLVE_SYNC:
-            continue
         call()
         torch.cuda.synchronize()
         torch.cuda.set_sync_debug_mode("error")

@@ -22,6 +22,7 @@ from torchcmtm import (
     velocity_from_qdot,
 )
 from torchcmtm.centroidal import center_of_mass
+from torchcmtm.jacobians import _jet_inverse
 from torchcmtm.layers import ModelModule
 from torchcmtm.simulation import (
     ForwardDynamics,
@@ -166,6 +167,20 @@ def test_q_coordinate_derivatives_match_autograd(name):
     assert rb.rel_err(d.qdd, forward_dynamics(model, q, qd, tau)) > 1e-3   # differs: spherical
     for got, want in zip(d[1:], ref):
         close(got, want, 1e-12)
+
+
+def test_jet_inverse_inverts_the_coordinate_jacobian():
+    """The closed-form ``J^{-1}`` of the q-coordinate derivatives, also for rotation angles
+    beyond pi (up to just below 2 pi, where ``J_r`` becomes singular)."""
+    _, _, model = rb.tree("floating_branched", seed=13)
+    q, qd, qdd = rb.random_state(model, 13, batch=(4,))
+    for i, scale in enumerate((0.5, 1.5, 1.99)):             # |r| up to about 6.25
+        for _, idx in model.rotvec_groups:
+            r = q[i, idx[:, -3:]]
+            q[i, idx[:, -3:]] = scale * math.pi * r / r.norm(dim=-1, keepdim=True)
+    jet = coordinate_jet(model, q, qd, qdd)
+    eye = torch.eye(jet.J.shape[-1], dtype=F64)
+    close(_jet_inverse(model, q) @ jet.J, eye.expand(jet.J.shape), 1e-11)
 
 
 def test_coordinate_choices_agree_without_multi_dof_joints():

@@ -544,6 +544,19 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
                          torch.cat([g.qddot.flatten(-2) for g in groups], -1))
 
 
+def _jet_inverse(model: Model, q: Tensor) -> Tensor:
+    """``J^{-1}`` (*B, m, m) of the :class:`CoordinateJet` of q (*B, nq), in closed form (no
+    linear solve, no host synchronisation on a GPU): ``J_r(q)^{-1}`` of a spherical joint
+    (:func:`~torchcmtm.spatial.so3_right_jacobian_inv`), ``blkdiag(R, J_r(r)^{-1})`` of a
+    free joint ``q = [p; r]``; blocks in the order of ``CoordinateJet.dofs``."""
+    blocks = []
+    for t, idx in model.rotvec_groups:                                  # idx (n, k)
+        r = q[..., idx][..., -3:]
+        Jinv = so3_right_jacobian_inv(r)                                 # (*B, n, 3, 3)
+        blocks.append(Jinv if t == JointType.SPHERICAL else _blkdiag2(so3_exp(r), Jinv))
+    return _block_diag(blocks)
+
+
 def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> Tensor:
     """Re-express columns w.r.t. ``d theta`` as columns w.r.t. the entries of q.
 

@@ -40,6 +40,7 @@ from ._checks import _tensor, as_state
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
+    _jet_inverse,
     _theta_columns_to_q,
     _with_columns,
     coordinate_jet,
@@ -151,7 +152,7 @@ def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
         jet = coordinate_jet(model, q, qd, psidot)
         if jet is not None:
             # d tau / d qddot = M J (J block-diagonal), so its inverse is J^{-1} M^{-1}
-            rows = torch.linalg.solve(jet.J, Tinv.index_select(-2, jet.dofs))
+            rows = _jet_inverse(model, q) @ Tinv.index_select(-2, jet.dofs)
             Tinv = Tinv.index_copy(-2, jet.dofs, rows)
             out = _with_columns(psidot, jet.dofs, jet.qddot)
     der = ForwardDynamicsDerivatives(out, -Tinv @ jac.dq, -Tinv @ jac.dqd, Tinv)
