@@ -99,6 +99,12 @@ def _cases(m):
         "TorqueJacobian": lambda: (layer_J(q, qd, qdd), layer_Jq(q, qd, qdd)),
         "ForwardKinematics": lambda: layer_fk(q),
         "ForwardDynamics_backward": lambda: backward(layer_fd(qg, qd, tau)),
+        # inside the transforms the Function's own calls are not seen on the CPU (the mode
+        # does not reach into it); on a GPU the synchronisation check does
+        "InverseDynamics_vmap_jacrev": lambda: torch.func.vmap(torch.func.jacrev(layer_id))(
+            q, qd, qdd),
+        "ForwardDynamics_vmap_grad": lambda: torch.func.vmap(torch.func.grad(
+            lambda x, a, b: layer_fd(x, a, b).sum()))(q, qd, tau),
     }
 
 

@@ -271,12 +271,41 @@ def test_caches_first_filled_inside_transforms_keep_plain_tensors(monkeypatch):
     g, g_ref = (vmap(grad(lambda x, a, b, ad=ad: tc.inverse_dynamics_ad(
         model, x, a, b, moon, analytical_grad=ad).sum()))(q, qd, qdd) for ad in (True, False))
     assert rel(g, g_ref) < 1e-5
+    # the constants first needed inside the transforms were stored (and are plain)
+    assert any(key[2] == torch.float32 for key, _ in tc.spatial._CONSTANTS.items())
     for (module, name) in caches:
         for key, value in getattr(module, name).items():
             leaves = value.values() if isinstance(value, dict) else [value]
             for t in torch.utils._pytree.tree_leaves(list(leaves)):
                 if isinstance(t, torch.Tensor):
                     assert not torch._C._functorch.is_functorch_wrapped_tensor(t), key
+
+
+def test_layer_gravity_buffers_are_their_own(monkeypatch):
+    """Each layer's ``gravity`` buffer is a copy: loading another state into it (in place)
+    leaves the default gravity of every other call alone."""
+    q, qd, qdd = state(TREE, (2,), seed=21)
+    before = tc.inverse_dynamics(TREE, q, qd, qdd).tau
+    for make in (InverseDynamics, TorqueJacobian, tc.ForwardDynamics):
+        layer, moon = make(TREE), make(TREE, gravity=(0.0, 0.0, -1.62))
+        layer.load_state_dict(moon.state_dict())
+        assert torch.equal(layer.gravity, moon.gravity)
+    assert torch.equal(tc.inverse_dynamics(TREE, q, qd, qdd).tau, before)
+
+
+def test_analytical_backwards_refuse_differentiated_axes():
+    """The analytical backwards do not differentiate the joint axes: asking for it raises
+    rather than dropping the gradient; plain autograd gives it."""
+    model = TREE.rebuilt()
+    model.axis = TREE.axis.clone().requires_grad_(True)
+    q, qd, qdd = state(TREE, (2,), seed=22, requires_grad=True)
+    with pytest.raises(ValueError, match="model.axis requires grad"):
+        tc.inverse_dynamics_ad(model, q, qd, qdd)
+    with pytest.raises(ValueError, match="model.axis requires grad"):
+        tc.forward_dynamics_ad(model, q, qd, qdd)
+    tau = tc.inverse_dynamics_ad(model, q, qd, qdd, analytical_grad=False)
+    (g,) = torch.autograd.grad(tau.sum(), model.axis)
+    assert g.abs().sum() > 0
 
 
 def test_non_tensor_f_ext_is_refused_by_the_layer_path():

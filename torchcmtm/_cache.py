@@ -1,12 +1,12 @@
 """Caches of tensors shared by every call: structure tables, constants, converted sequences.
 
 A cached tensor is built once and then read by calls in any autograd or transform context,
-so it must be a plain tensor.  It is built outside inference mode (an inference tensor could
-not be saved for backward), and never inside a ``torch.func`` transform (tensors made there
-are wrapped at the transform's level and must not outlive it): a miss there builds the
-value for the call alone.  While ``torch.compile`` traces, or under a dispatch mode such as
-``FakeTensorMode``, the cache is not read either (the value is built afresh: a constant of
-the graph, a fake tensor).
+so it must be a plain tensor: it is built outside inference mode (an inference tensor could
+not be saved for backward) and with ``torch.func`` transforms disabled (a tensor made inside
+one would be wrapped at the transform's level, which it must not outlive).  The builds read
+Python data and module constants only, so neither changes their values.  While
+``torch.compile`` traces, or under a dispatch mode such as ``FakeTensorMode``, the cache is
+neither read nor filled: the value is built afresh (a constant of the graph, a fake tensor).
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ def _traced() -> bool:
 
 
 class SharedCache:
-    """A bounded map ``key -> value`` (oldest entries evicted first) whose values are built
-    by ``build()`` on a miss and stored where the module doc allows.  Values are shared by
-    all callers, who must not write into them."""
+    """A bounded map ``key -> value`` (the oldest entries evicted first) whose values are
+    built by ``build()`` on a miss, as the module doc says.  Values are shared by all
+    callers, who must not write into them."""
 
     def __init__(self, max_size: int):
         self.max_size = max_size
@@ -44,9 +44,7 @@ class SharedCache:
         value = self._entries.get(key)
         if value is not None:
             return value
-        if under_func_transform():
-            return build()
-        with torch.inference_mode(False):
+        with torch.inference_mode(False), torch._C._DisableFuncTorch():
             value = build()
         with self._lock:
             while len(self._entries) >= self.max_size:

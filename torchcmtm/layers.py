@@ -343,9 +343,19 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     params = [getattr(model, n) for n in PARAMS]
     if not analytical_grad or not _differentiated(q, qd, qdd, gravity, f_ext, *params):
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
+    _check_axis_constant(model)
     out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
                                         gravity, f_ext, *params)
     return out if return_wrenches else out[0]
+
+
+def _check_axis_constant(model: Model) -> None:
+    """The analytical backwards differentiate the model parameters of :data:`PARAMS`, not
+    the joint axes: refuse axes that autograd would differentiate (their gradient would be
+    dropped)."""
+    if torch.is_grad_enabled() and model.axis.requires_grad:
+        raise ValueError("model.axis requires grad, but the analytical backward does not "
+                         "differentiate the joint axes; use analytical_grad=False")
 
 
 def _differentiated(*tensors) -> bool:

@@ -48,7 +48,15 @@ from .jacobians import (
     velocity_from_qdot,
 )
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
-from .layers import PARAMS, ModelModule, _gravity_tensor, _robot, _with_params
+from .layers import (
+    PARAMS,
+    ModelModule,
+    _check_axis_constant,
+    _gravity_buffer,
+    _gravity_tensor,
+    _robot,
+    _with_params,
+)
 from .model import JointType, Model
 from .spatial import inertia_apply, so3_exp, so3_log, so3_right_jacobian
 
@@ -286,6 +294,7 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     gravity = _gravity_tensor(model, gravity)
     if not analytical_grad:
         return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
+    _check_axis_constant(model)
     return ForwardDynamicsFunction.apply(model, coords, q, qd, tau, gravity, f_ext,
                                          *(getattr(model, n) for n in PARAMS))
 
@@ -309,7 +318,7 @@ class ForwardDynamics(nn.Module):
         _check_coords(coords)
         self.robot = _robot(model)
         self.coords, self.analytical_grad = coords, analytical_grad
-        self.register_buffer("gravity", _gravity_tensor(self.robot.model(), gravity))
+        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
                 f_ext: Tensor | None = None) -> Tensor:
