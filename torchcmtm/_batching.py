@@ -48,6 +48,11 @@ def compile_options(device: torch.device | str = "cpu") -> dict[str, object]:
     return options
 
 
+def under_func_transform() -> bool:
+    """Whether a ``torch.func`` transform (vmap, jacfwd, jacrev, ...) is tracing the call."""
+    return torch._C._functorch.peek_interpreter_stack() is not None
+
+
 def default_chunk(model) -> int | None:
     """Samples per chunk: None (no chunking) off the CPU and under ``torch.compile``.
 

@@ -18,11 +18,6 @@ from typing import Any
 import torch
 
 
-def under_func_transform() -> bool:
-    """Whether a ``torch.func`` transform (vmap, jacfwd, jacrev, ...) is tracing the call."""
-    return torch._C._functorch.peek_interpreter_stack() is not None
-
-
 def _traced() -> bool:
     """Whether torch.compile traces the call or a dispatch mode (fake tensors) is active."""
     return torch.compiler.is_compiling() or torch._C._len_torch_dispatch_stack() > 0

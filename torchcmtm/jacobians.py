@@ -44,8 +44,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._batching import default_chunk, in_chunks
-from ._cache import under_func_transform
+from ._batching import default_chunk, in_chunks, under_func_transform
 from ._checks import as_state, as_vector, constant_tensor
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._cache import under_func_transform
+from ._batching import under_func_transform
 from ._checks import as_state, as_vector, constant_tensor
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
