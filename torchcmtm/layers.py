@@ -27,6 +27,7 @@ from .jacobians import (
     COORDS,
     Jacobian,
     _JetGroup,
+    _needs_grad,
     _rate_jets,
     _theta_columns_to_q,
     _velocities,
@@ -340,12 +341,15 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     _check_coords(coords)
     q, qd, qdd = _broadcast_state(model, q, qd, qdd)
     gravity = _gravity_tensor(model, gravity)
-    params = [getattr(model, n) for n in PARAMS]
-    if not analytical_grad or not _differentiated(q, qd, qdd, gravity, f_ext, *params):
+    # the Function only where a reverse-mode backward may follow (inside torch.func.grad, vjp
+    # and jacrev the inputs require grad); otherwise the plain forward, with the Function's
+    # values, which torch.compile traces as one graph (dynamo does not trace the Function
+    # when no input requires grad) and forward mode (jacfwd, jvp) differentiates
+    if not analytical_grad or not _needs_grad(model, q, qd, qdd, gravity, f_ext):
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
     _check_axis_constant(model)
     out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
-                                        gravity, f_ext, *params)
+                                        gravity, f_ext, *(getattr(model, n) for n in PARAMS))
     return out if return_wrenches else out[0]
 
 
@@ -356,17 +360,6 @@ def _check_axis_constant(model: Model) -> None:
     if torch.is_grad_enabled() and model.axis.requires_grad:
         raise ValueError("model.axis requires grad, but the analytical backward does not "
                          "differentiate the joint axes; use analytical_grad=False")
-
-
-def _differentiated(*tensors) -> bool:
-    """Whether a reverse-mode backward through a call on ``tensors`` may follow: grad mode is
-    on and one of them requires grad (as the inputs inside ``torch.func.grad``, ``vjp`` and
-    ``jacrev`` do).  Otherwise :func:`inverse_dynamics_ad` computes the forward alone, the
-    values of :class:`InverseDynamicsFunction`'s forward, which ``torch.compile`` traces as
-    one graph (dynamo does not trace that Function when no input requires grad) and forward
-    mode (``jacfwd``, ``jvp``) differentiates."""
-    return torch.is_grad_enabled() and any(isinstance(t, Tensor) and t.requires_grad
-                                           for t in tensors)
 
 
 # --- modules -----------------------------------------------------------------------------------
