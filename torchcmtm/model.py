@@ -119,7 +119,8 @@ def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointTy
     nv = sum(nvs)
     v_start = [sum(nvs[:i]) for i in range(L)]
     dof_link = [i for i, n in enumerate(nvs) for _ in range(n)]
-    T: dict = {"dof_link_list": tuple(dof_link)}
+    T: dict = {"nv": nv, "v_start": tuple(v_start), "link_nv": tuple(nvs),
+               "dof_link_list": tuple(dof_link)}
     T["dof_link"] = dl = torch.tensor(dof_link, dtype=torch.long, device=dev)
     # K_dof = [axis; axis] * weights + units: weights pick the axis half of revolute (angular)
     # and prismatic (linear) DoFs; units are the spherical (angular) and free columns
@@ -271,20 +272,13 @@ class Model:
         self.mass, self.com, self.inertia = mass, com, inertia
         self.frames = dict(frames or {})
         self.n_links = L
-        nvs = [NV_OF[t] for t in self.joint_types]
-        self.nv = self.nq = sum(nvs)
-        starts = [0]
-        for n in nvs[:-1]:
-            starts.append(starts[-1] + n)
-        self.v_start = tuple(starts)
-        self.link_nv = tuple(nvs)
-        dt, dev = axis.dtype, axis.device
-        inf = torch.full((self.nv,), math.inf, dtype=dt, device=dev)
+        self._build_tables()                                # nv, v_start, link_nv, ...
+        self.nq = self.nv
+        inf = torch.full((self.nv,), math.inf, dtype=axis.dtype, device=axis.device)
         self.q_lower = -inf if q_lower is None else q_lower
         self.q_upper = inf if q_upper is None else q_upper
         self.v_limit = inf if v_limit is None else v_limit
         self.tau_limit = inf if tau_limit is None else tau_limit
-        self._build_tables()
 
     # --- derived integer tables ---------------------------------------------------------
 
