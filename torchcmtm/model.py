@@ -97,17 +97,8 @@ def rpy_to_matrix(rpy: Sequence[float]) -> Tensor:
     )
 
 
+# the tables of _build_structure_tables by (parents, joint types, device, dtype)
 _STRUCTURES = SharedCache(256)
-
-
-def _structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
-                      device: torch.device, dtype: torch.dtype) -> dict:
-    """The index tables of a tree, cached (:class:`~torchcmtm._cache.SharedCache`): every
-    Model of one structure, device and dtype shares them (a layer rebuilds its Model in every
-    forward, and a rebuild then costs no table construction, nor, on a GPU, host-to-device
-    copies).  Read-only: the tuples, dicts and tensors are shared."""
-    return _STRUCTURES.get((parents, joint_types, device, dtype),
-                           lambda: _build_structure_tables(parents, joint_types, device, dtype))
 
 
 def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointType, ...],
@@ -228,7 +219,7 @@ class Model:
         K_dof (nv, 6): the column of K_i (eq. 35) of each DoF in its link frame.
 
     The other index tables (levels, ancestors, type groups, ...) are shared by the models of
-    one structure, device and dtype (:func:`_structure_tables`): read-only.
+    one structure, device and dtype (:func:`_build_structure_tables`): read-only.
     """
 
     def __init__(
@@ -283,10 +274,13 @@ class Model:
     # --- derived integer tables ---------------------------------------------------------
 
     def _build_tables(self) -> None:
-        """The index tables of the structure (shared, cached per structure, device and dtype:
-        :func:`_structure_tables`) and the joint screws ``K_dof``, ``K_full`` from ``axis``."""
-        tables = _structure_tables(self.parents, self.joint_types, self.axis.device,
-                                   self.axis.dtype)
+        """The index tables of the structure and the joint screws ``K_dof``, ``K_full`` from
+        ``axis``.  The tables are cached (:class:`~torchcmtm._cache.SharedCache`): every
+        Model of one structure, device and dtype shares them, so a layer's rebuild of its
+        Model in every forward costs no table construction, nor, on a GPU, host-to-device
+        copies."""
+        key = (self.parents, self.joint_types, self.axis.device, self.axis.dtype)
+        tables = _STRUCTURES.get(key, lambda: _build_structure_tables(*key))
         vars(self).update({k: v for k, v in tables.items() if not k.startswith("_")})
         # K_dof (nv, 6): [axis; 0] (prismatic) or [0; axis] (revolute) of the DoF's link, plus
         # the unit columns of the spherical and free joints (exact: products with 0/1 weights)
