@@ -49,7 +49,8 @@ def random_chain(n: int, seed: int = 0) -> torchcmtm.Model:
         R = torch.linalg.qr(rnd(3, 3))[0]
         R = R * torch.linalg.det(R)                          # a proper rotation
         Q = torch.linalg.qr(rnd(3, 3))[0]
-        principal = 0.005 + 0.015 * torch.rand(3, generator=g, dtype=torch.float64)
+        second = 0.0025 + 0.0075 * torch.rand(3, generator=g, dtype=torch.float64)
+        principal = second.sum() - second                    # triangle inequality holds
         b.add_joint(f"j{i}", parent, f"l{i}", "revolute", axis=rnd(3), p=0.15 * rnd(3), R=R,
                     mass=0.5 + 1.5 * float(torch.rand(1, generator=g)), com=0.05 * rnd(3),
                     inertia=Q @ torch.diag(principal) @ Q.T)

@@ -31,11 +31,12 @@ def random_tree(n: int, seed: int, branching: bool, prismatic: bool) -> torchcmt
             else links[-1]
         R = torch.linalg.qr(rnd(3, 3))[0]
         R = R * torch.linalg.det(R)
-        L = rnd(3, 3)
+        Q = torch.linalg.qr(rnd(3, 3))[0]
+        s = 0.01 + 0.1 * torch.rand(3, generator=g, dtype=torch.float64)  # second moments
         b.add_joint(f"j{i}", parent, f"l{i}", "prismatic" if prismatic and i % 3 == 1
                     else "revolute", axis=rnd(3), p=0.3 * rnd(3), R=R,
                     mass=0.5 + float(torch.rand(1, generator=g)), com=0.2 * rnd(3),
-                    inertia=0.1 * L @ L.T + 0.01 * torch.eye(3, dtype=torch.float64))
+                    inertia=Q @ torch.diag(s.sum() - s) @ Q.T)
         links.append(f"l{i}")
     return b.build()
 

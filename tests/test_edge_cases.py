@@ -207,6 +207,196 @@ def test_bad_inputs_raise_clear_errors():
         tc.joint_wrench_jacobian(model, q, qd, qdd, links=[model.n_links])
 
 
+def _f64(*shape):
+    return torch.randn(*shape, dtype=torch_f64, generator=torch.Generator().manual_seed(5))
+
+
+@pytest.mark.parametrize("chunk_size, error, match", [
+    (-5, ValueError, "chunk_size must be a positive int, -1 or None, got -5"),
+    (0, ValueError, "chunk_size must be a positive int"),
+    (2.5, TypeError, "chunk_size must be a positive int"),
+    ("4", TypeError, "chunk_size must be a positive int"),
+    (True, TypeError, "chunk_size must be a positive int"),
+])
+def test_bad_chunk_sizes_are_refused(chunk_size, error, match):
+    """A negative chunk size once returned the uninitialised output (its loop never ran)."""
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=2, batch=(40,))
+    with pytest.raises(error, match=match):
+        tc.torque_jacobian(model, q, qd, qdd, chunk_size=chunk_size)
+    with pytest.raises(error, match=match):
+        tc.torque_vjp(model, q, qd, qdd, torch.ones_like(qd), chunk_size=chunk_size)
+    ref = tc.torque_jacobian(model, q, qd, qdd, chunk_size=None)
+    for ok in (1, 7, np.int64(16), 1000):
+        got = tc.torque_jacobian(model, q, qd, qdd, chunk_size=ok)
+        assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref))
+
+
+def test_joint_and_link_indices_are_checked_and_normalised():
+    model = mixed_tree()                               # 5 joints (free root first)
+    q, qd, qdd = random_state(model, seed=3, batch=(2,))
+    full = tc.torque_jacobian(model, q, qd, qdd)
+    last = model.joint_dofs(model.n_links - 1)
+    for rows in (-1, [-1], [model.n_links - 1], np.int64(-1), torch.tensor(-1),
+                 torch.tensor([model.n_links - 1]), model.joint_names[-1]):
+        got = tc.torque_jacobian(model, q, qd, qdd, rows=rows)
+        assert torch.allclose(got.dq, full.dq[:, last.start:last.stop], rtol=0, atol=1e-12)
+    links = tc.link_motion_jacobian(model, q, qd, qdd)
+    for sel in (-1, [-1], (model.n_links - 1,), np.array([model.n_links - 1])):
+        got = tc.link_motion_jacobian(model, q, qd, qdd, links=sel)
+        assert torch.allclose(got.dq, links.dq[:, -1:], rtol=0, atol=1e-12), sel
+    assert tc.torque_jacobian(model, q, qd, qdd, rows=[]).dq.shape == (2, 0, model.nv)
+    for bad, error, match in [
+        ([1.5], TypeError, r"rows\[0\] must be an integer index"),
+        ([True], TypeError, r"rows\[0\] must be an integer index"),
+        (True, TypeError, "rows must be an integer index"),
+        ({0: 1}, TypeError, "rows must be an index, a name or an ordered sequence"),
+        ({0, 1}, TypeError, "ordered sequence"),
+        (1.0, TypeError, "rows must be an index, a name or an ordered sequence of them, got "
+                         "float"),
+        (torch.tensor(1.0), TypeError, "rows must be an integer index, got a tensor"),
+        (99, IndexError, f"rows = 99 is out of range for {model.n_links} joints"),
+        ([-model.n_links - 1], IndexError, rf"rows\[0\] = {-model.n_links - 1} is out of"),
+        ([[0, 1]], TypeError, r"rows\[0\] must be an integer index"),
+    ]:
+        with pytest.raises(error, match=match):
+            tc.torque_jacobian(model, q, qd, qdd, rows=bad)
+        with pytest.raises(error, match=match.replace("rows", "links").replace(
+                "joints", "links")):
+            tc.joint_wrench_jacobian(model, q, qd, qdd, links=bad)
+    with pytest.raises(IndexError, match="joint = 7 is out of range"):
+        model.joint_dofs(7)
+    with pytest.raises(IndexError, match="rows = 99 is out of range"):
+        tc.layers.TorqueJacobian(model, rows=99)           # at construction, not forward
+    with pytest.raises(KeyError, match="not a moving joint"):
+        tc.layers.TorqueJacobian(model, rows="nope")
+    layer = tc.layers.TorqueJacobian(model, rows=[-1, model.joint_names[0]])
+    assert layer.rows == [model.n_links - 1, 0]
+
+
+def test_frames_and_kinematics_arguments_are_checked():
+    model = mixed_tree()
+    other = spherical_chain()
+    q, _, _ = random_state(model, seed=4, batch=(2,))
+    kin = tc.forward_kinematics(model, q)
+    name = sorted(model.frames)[0]
+    one = tc.frame_motion(model, kin, name)             # a single name, as the layer takes
+    assert torch.equal(one.p, tc.frame_motion(model, kin, [name]).p)
+    for bad, error, match in [
+        ([], ValueError, "frames must name at least one frame"),
+        (None, TypeError, "frames must be a frame name or a sequence of them, got None"),
+        (5, TypeError, "frames must be a frame name or a sequence"),
+        (["nope"], KeyError, r"frames: unknown frame names \['nope'\]"),
+    ]:
+        with pytest.raises(error, match=match):
+            tc.frame_motion(model, kin, bad)
+        if bad is not None:                            # the layer's None: all links
+            with pytest.raises(error, match=match):
+                tc.layers.ForwardKinematics(model, bad)
+    # kinematics of another model (it silently read the wrong links), or not kinematics
+    q_other, _, _ = random_state(other, seed=4, batch=(2,))
+    with pytest.raises(ValueError, match=rf"kin must be of model .*{model.n_links} links"):
+        tc.frame_motion(model, tc.forward_kinematics(other, q_other), [name])
+    with pytest.raises(ValueError, match="kin must be of model"):
+        tc.composite_blocks(model, tc.forward_kinematics(model.to(torch.float32), q.float()))
+    with pytest.raises(TypeError, match="kin must be the Kinematics of forward_kinematics"):
+        tc.composite_blocks(model, None)
+
+
+def test_model_argument_must_be_a_model():
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=6)
+    module = tc.layers.ModelModule(model)
+    for fn in (tc.forward_kinematics, tc.inverse_dynamics, tc.torque_jacobian,
+               tc.mass_matrix, tc.center_of_mass,
+               lambda m, q: tc.coordinate_jet(m, q, qd, qdd)):
+        with pytest.raises(TypeError, match=r"got ModelModule; call module\.model\(\)"):
+            fn(module, q)
+        with pytest.raises(TypeError, match="model must be a torchcmtm.Model, got NoneType"):
+            fn(None, q)
+    with pytest.raises(TypeError, match="model must be a torchcmtm.Model, got str"):
+        tc.layers.ModelModule("ur5")
+    for bad in (None, 5, ["mass", 3]):
+        with pytest.raises(TypeError, match="learnable must be a parameter name"):
+            tc.layers.ModelModule(model, learnable=bad)
+
+
+def test_coordinate_jet_checks_its_state():
+    model = mixed_tree()                               # free root and a spherical joint
+    q, qd, qdd = random_state(model, seed=7, batch=(3,))
+    wide = torch.cat((qd, qd[..., :1]), -1)
+    with pytest.raises(ValueError, match=rf"qd must have shape \(\*B, {model.nv}\)"):
+        tc.coordinate_jet(model, q, wide, qdd)
+    with pytest.raises(TypeError, match="q has dtype torch.float32"):
+        tc.coordinate_jet(model, q.float(), qd, qdd)
+    with pytest.raises(TypeError, match="q must be a torch.Tensor"):
+        tc.coordinate_jet(model, q.tolist(), qd, qdd)
+    with pytest.raises(ValueError, match="qdot must have shape"):
+        tc.velocity_from_qdot(model, q, qd[..., :3], qdd)   # the caller's argument names
+    q = q.clone()
+    q[0, 0] = float("nan")
+    with tc.check_finite(), pytest.raises(ValueError, match="q contains NaN"):
+        tc.coordinate_jet(model, q, qd, qdd)
+
+
+def test_gravity_f_ext_and_grad_batches_are_checked():
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=8, batch=(4,))
+    L = model.n_links
+    for fn in (lambda **kw: tc.inverse_dynamics(model, q, qd, qdd, **kw),
+               lambda **kw: tc.torque_jacobian(model, q, qd, qdd, **kw),
+               lambda **kw: tc.joint_wrench_jacobian(model, q, qd, qdd, **kw),
+               lambda **kw: tc.torque_vjp(model, q, qd, qdd, torch.ones_like(qd), **kw)):
+        with pytest.raises(ValueError, match=r"f_ext has batch shape \(5,\), which does not "
+                                             r"broadcast with the batch shape \(4,\)"):
+            fn(f_ext=_f64(5, L, 6))
+        with pytest.raises(ValueError, match=r"gravity has batch shape \(3,\)"):
+            fn(gravity=_f64(3, 3))
+        with pytest.raises(TypeError, match="gravity must be a tensor or a sequence of 3 "
+                                            "numbers, got 'down'"):
+            fn(gravity="down")
+    for fn in (tc.link_motion_jacobian, tc.joint_torque_regressor, tc.joint_wrench_regressor):
+        with pytest.raises(ValueError, match=r"gravity has batch shape \(5,\)"):
+            fn(model, q, qd, qdd, gravity=_f64(5, 3))
+    with pytest.raises(ValueError, match=r"^q, qd and the model's parameters have batch "
+                                         r"shapes that do not broadcast: q \(4,\), qd \(3,\)"):
+        tc.forward_kinematics(model, q, qd[:3])
+    with pytest.raises(ValueError, match=r"grad has batch shape \(3,\)"):
+        tc.torque_vjp(model, q, qd, qdd, _f64(3, model.nv))
+    with pytest.raises(TypeError, match="grad must be a tensor or a sequence"):
+        tc.torque_vjp(model, q, qd, qdd, None)
+    with tc.check_finite(), pytest.raises(ValueError, match="f_ext contains NaN"):
+        tc.inverse_dynamics(model, q, qd, qdd, f_ext=torch.full((L, 6), float("nan"),
+                                                                 dtype=torch_f64))
+
+
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_external_wrenches_may_extend_the_state_batch(coords):
+    """f_ext (2, 4, L, 6) with a (4, n) state: every function gives what the state expanded
+    to (2, 4, n) gives (the Jacobians and the analytical backward once failed on it)."""
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=9, batch=(4,))
+    f_ext = _f64(2, 4, model.n_links, 6)
+    big = [x.expand(2, 4, -1) for x in (q, qd, qdd)]
+    for fn in (tc.torque_jacobian, tc.joint_wrench_jacobian):
+        got, ref = fn(model, q, qd, qdd, coords, f_ext=f_ext), fn(model, *big, coords,
+                                                                   f_ext=f_ext)
+        assert got.dq.shape[:2] == (2, 4)
+        assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref))
+    w = _f64(model.nv)
+    got = tc.torque_vjp(model, q, qd, qdd, w, coords, f_ext=f_ext)
+    ref = tc.torque_vjp(model, *big, w, coords, f_ext=f_ext)
+    assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref))
+    grads = []
+    for analytical in (True, False):
+        layer = tc.layers.InverseDynamics(model, coords=coords, analytical_grad=analytical)
+        x = [t.clone().requires_grad_() for t in (q, qd, qdd)]
+        tau = layer(*x, f_ext=f_ext)
+        assert tau.shape == (2, 4, model.nv)
+        grads.append(torch.autograd.grad((tau * _f64(*tau.shape)).sum(), x))
+    assert all(torch.allclose(a, b, rtol=0, atol=1e-11) for a, b in zip(*grads))
+
+
 def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     """A flat gravity sequence is converted once per dtype and device (cached, made outside
     inference mode); nested sequences (per-sample gravity) are converted each call.  All

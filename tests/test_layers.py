@@ -28,16 +28,18 @@ COORDS = ("tangent", "q")
 
 
 def _build(specs, floating: bool, seed: int) -> tc.Model:
-    """A ModelBuilder tree with random offsets and positive definite inertias."""
+    """A ModelBuilder tree with random offsets and physical (positive definite, triangle
+    inequality) inertias."""
     g = torch.Generator().manual_seed(seed)
 
     def rnd(*shape):
         return torch.randn(*shape, generator=g, dtype=F64)
 
-    def body():
-        A = rnd(3, 3)
+    def body():                          # principal moments from second moments s
+        s = 0.02 + 0.05 * torch.rand(3, generator=g, dtype=F64)
+        Q = so3_exp(rnd(3))
         return dict(mass=1.0 + float(rnd(()).abs()), com=0.1 * rnd(3),
-                    inertia=0.1 * A @ A.T + 0.05 * torch.eye(3, dtype=F64))
+                    inertia=Q @ torch.diag(s.sum() - s) @ Q.T)
 
     b = tc.ModelBuilder()
     b.add_root("base", floating=floating, **body())

@@ -423,6 +423,213 @@ def test_builder_errors(case):
         fn(_builder())
 
 
+def _j2(**kw):
+    """``add_joint("j2", "l1", "l2", "revolute", **kw)`` on a builder."""
+    return lambda b: b.add_joint("j2", "l1", "l2", kw.pop("type", "revolute"), **kw)
+
+
+EYE = torch.eye(3, dtype=F64)
+# (call, exception, pattern): the pattern names the argument and what was expected
+BUILDER_ARGUMENT_ERRORS = {
+    "nan_mass": (_j2(mass=math.nan), ValueError, "'j2': mass must be a finite number, got nan"),
+    "inf_com": (_j2(com=(math.inf, 0, 0)), ValueError, r"'j2': com must be finite, got \[inf"),
+    "nan_p": (_j2(p=(0, 0, math.nan)), ValueError, r"'j2': p must be finite"),
+    "nan_R": (_j2(R=EYE * math.nan), ValueError, r"'j2': R must be finite"),
+    "zero_R": (_j2(R=torch.zeros(3, 3)), ValueError, r"'j2': R must be a rotation matrix"),
+    "scaled_R": (_j2(R=2 * EYE), ValueError, r"'j2': R must be a rotation matrix"),
+    "reflection_R": (_j2(R=torch.diag(torch.tensor([1.0, 1.0, -1.0]))), ValueError,
+                     r"'j2': R must be a rotation matrix .*det -1"),
+    "R_shape": (_j2(R=torch.eye(2)), ValueError, r"'j2': R must have shape \(3, 3\), got \(2, 2\)"),
+    "negative_inertia": (_j2(inertia=-EYE), ValueError,
+                         "'j2': inertia is not physically consistent: inertia matrix must be "
+                         "positive semi-definite"),
+    "triangle_inertia": (_j2(inertia=torch.diag(torch.tensor([1.0, 1.0, 2.5]))), ValueError,
+                         "'j2': inertia is not physically consistent: .*triangle inequality"),
+    "asymmetric_inertia": (_j2(inertia=EYE + torch.triu(torch.ones(3, 3), 1) * 0.1),
+                           ValueError, "'j2': inertia must be a symmetric matrix"),
+    "nan_inertia": (_j2(inertia=EYE * math.nan), ValueError, "'j2': inertia must be finite"),
+    "inertia_shape": (_j2(inertia=(1, 1, 1)), ValueError,
+                      r"'j2': inertia must have shape \(3, 3\), got \(3,\)"),
+    "com_shape": (_j2(com=(0, 0)), ValueError, r"'j2': com must have shape \(3,\), got \(2,\)"),
+    "axis_str": (_j2(axis="z"), TypeError, "'j2': axis must be 3 numbers .*got 'z'"),
+    "axis_shape": (_j2(axis=(0, 1)), ValueError, r"'j2': axis must have shape \(3,\)"),
+    "com_complex": (_j2(com=torch.tensor([1j, 0, 0])), TypeError, "'j2': com must be 3 numbers"),
+    "p_mixed": (_j2(p=(0, "a", 0)), TypeError, "'j2': p must be 3 numbers"),
+    "lower_above_upper": (_j2(lower=1.0, upper=0.5), ValueError,
+                          "'j2': lower = 1.0 is greater than upper = 0.5"),
+    "nan_upper": (_j2(upper=math.nan), ValueError, "'j2': upper must be a number, got nan"),
+    "lower_str": (_j2(lower="a"), TypeError, "'j2': lower must be a real number or None, got 'a'"),
+    "lower_tensor": (_j2(lower=torch.zeros(2)), TypeError, "'j2': lower must be a real number"),
+    "negative_velocity_limit": (_j2(velocity_limit=-1.0), ValueError,
+                                "'j2': velocity_limit must be >= 0"),
+    "nan_velocity_limit": (_j2(velocity_limit=math.nan), ValueError,
+                           "'j2': velocity_limit must be >= 0"),
+    "negative_effort_limit": (_j2(effort_limit=-2), ValueError, "'j2': effort_limit must be >= 0"),
+    "mass_str": (_j2(mass="1"), TypeError, "'j2': mass must be a real number, got '1'"),
+    "mass_bool": (_j2(mass=True), TypeError, "'j2': mass must be a real number, got True"),
+    "mass_vector": (_j2(mass=torch.ones(2)), TypeError, "'j2': mass must be a real number"),
+    "name_not_str": (lambda b: b.add_joint(5, "l1", "l2", "revolute"), TypeError,
+                     "add_joint: name must be a str, got int"),
+    "parent_not_str": (lambda b: b.add_joint("j2", 1, "l2", "revolute"), TypeError,
+                       "'j2': parent must be a str, got int"),
+    "child_not_str": (lambda b: b.add_joint("j2", "l1", None, "revolute"), TypeError,
+                      "'j2': child must be a str, got NoneType"),
+    "type_not_str": (lambda b: b.add_joint("j2", "l1", "l2", ["revolute"]), TypeError,
+                     "'j2': type must be a str, got list"),
+    "frame_bad_R": (lambda b: b.add_frame("f", "l1", R=2 * EYE), ValueError,
+                    "add_frame 'f': R must be a rotation matrix"),
+    "frame_nan_p": (lambda b: b.add_frame("f", "l1", p=(math.nan, 0, 0)), ValueError,
+                    "add_frame 'f': p must be finite"),
+    "frame_name_not_str": (lambda b: b.add_frame(1, "l1"), TypeError,
+                           "add_frame: name must be a str, got int"),
+    "root_nan_mass": (lambda b: ModelBuilder().add_root("base", floating=True, mass=math.nan),
+                      ValueError, "add_root 'base': mass must be a finite number"),
+    "root_bad_inertia": (lambda b: ModelBuilder().add_root("base", inertia=-EYE), ValueError,
+                         "add_root 'base': inertia is not physically consistent"),
+    "root_floating_not_bool": (lambda b: ModelBuilder().add_root("base", floating="no"),
+                               TypeError, "add_root: floating must be a bool, got 'no'"),
+    "root_link_not_str": (lambda b: ModelBuilder().add_root(None), TypeError,
+                          "add_root: link must be a str, got NoneType"),
+    "builder_name": (lambda b: ModelBuilder(name=5), TypeError,
+                     "ModelBuilder: name must be a str, got int"),
+    "builder_check_inertia": (lambda b: ModelBuilder(check_inertia="yes"), TypeError,
+                              "ModelBuilder: check_inertia must be a bool"),
+}
+
+
+@pytest.mark.parametrize("case", list(BUILDER_ARGUMENT_ERRORS))
+def test_builder_argument_errors(case):
+    fn, exc, match = BUILDER_ARGUMENT_ERRORS[case]
+    with pytest.raises(exc, match=match):
+        fn(_builder())
+
+
+def test_builder_refusal_leaves_the_builder_unchanged():
+    """A refused joint (even the first, which would declare the root) changes nothing."""
+    b = ModelBuilder()
+    with pytest.raises(ValueError, match="mass"):
+        b.add_joint("j1", "base", "l1", "revolute", mass=math.nan)
+    b.add_root("world_link")                                   # the root is still free
+    b.add_joint("j1", "world_link", "l1", "revolute", mass=1.0)
+    with pytest.raises(ValueError, match="R must be a rotation"):
+        b.add_joint("j2", "l1", "l2", "revolute", R=2 * EYE)
+    with pytest.raises(ValueError, match="inertia"):
+        b.add_joint("j2", "l1", "l2", "fixed", inertia=-EYE)
+    b.add_joint("j2", "l1", "l2", "revolute", mass=1.0)
+    model = b.build()
+    assert model.joint_names == ("j1", "j2") and model.link_names == ("l1", "l2")
+    f = ModelBuilder()
+    with pytest.raises(ValueError, match="mass"):
+        f.add_root("base", floating=True, mass=-1.0)
+    f.add_root("base", floating=True, mass=1.0)
+    assert f.build().joint_names == ("root_joint",)
+
+
+def test_builder_accepts_numpy_and_tensor_values_and_can_skip_the_inertia_check():
+    R = rb._random_rotation(np.random.default_rng(0))
+    b = ModelBuilder()
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute", axis=np.array([0, 0, 2]), R=R,
+                p=torch.tensor([0.1, 0.0, 0.0]), mass=np.float64(2.0),
+                com=np.array([0.0, 0.1, 0.0], dtype=np.float32),
+                inertia=torch.diag(torch.tensor([0.02, 0.03, 0.04])),
+                lower=torch.tensor(-1.0), upper=np.float32(1.0), velocity_limit=3,
+                effort_limit=0)
+    b.add_joint("j2", "l1", "l2", "spherical", axis=None, mass=torch.tensor(1.5, dtype=F64))
+    model = b.build()
+    close(model.R_off[0], R, 1e-15)
+    assert float(model.mass[0]) == 2.0 and float(model.mass[1]) == 1.5
+    assert model.q_lower[0] == -1.0 and model.q_upper[0] == 1.0 and model.v_limit[0] == 3.0
+    assert math.isinf(model.tau_limit[0])                          # 0: no limit, as before
+    rod = torch.diag(torch.tensor([1.0, 1.0, 2.5], dtype=F64))     # violates the triangle law
+    loose = ModelBuilder(check_inertia=False)
+    loose.add_joint("j1", "base", "l1", "revolute", mass=1.0, inertia=rod)
+    close(loose.build().inertia[0], rod, 0)
+
+
+def test_from_urdf_check_inertia_false_still_loads_inconsistent_inertias():
+    bad = "".join(['<robot name="r">', _link("base", 1.0), _link("l1", 1.0, inertia=(1, 0, 0, 1,
+                                                                                     0, 5)),
+                   _joint("j1", "revolute", "base", "l1", "0 0 0", "0 0 0", "0 0 1", True),
+                   "</robot>"])
+    with pytest.raises(URDFError, match="triangle"):
+        Model.from_urdf(bad)
+    with pytest.warns(UserWarning, match="check_inertia=False"):
+        model = Model.from_urdf(bad, check_inertia=False)
+    close(model.inertia[0], torch.diag(torch.tensor([1.0, 1.0, 5.0], dtype=F64)), 1e-15)
+
+
+# --- argument checks of the Model methods and loaders ----------------------------------------
+
+
+@pytest.mark.parametrize("case", ["wide", "narrow", "scalar", "list", "long"])
+@pytest.mark.parametrize("direction", ["to", "from"])
+def test_pinocchio_configuration_width_is_checked(direction, case):
+    model = rb.torch_model("solo12")                           # nq 18 here, 19 in Pinocchio
+    name, n = ("q", 18) if direction == "to" else ("q_pin", 19)
+    fn = model.q_to_pinocchio if direction == "to" else model.q_from_pinocchio
+    x = {"wide": torch.zeros(3, n + 1, dtype=F64), "narrow": torch.zeros(3, n - 1, dtype=F64),
+         "scalar": torch.tensor(0.0, dtype=F64), "list": [0.0] * n,
+         "long": torch.zeros(3, n, dtype=torch.long)}[case]
+    exc = TypeError if case in ("list", "long") else ValueError
+    pattern = (rf"{name} must be a floating-point tensor of shape \(\*, {n}\)" if exc is TypeError
+               else rf"{name} must have shape \(\*, {n}\), got {re.escape(str(tuple(x.shape)))}")
+    with pytest.raises(exc, match=pattern):
+        fn(x)
+
+
+def test_pinocchio_configuration_width_of_a_fixed_base_arm():
+    model = rb.torch_model("ur5")
+    with pytest.raises(ValueError, match=r"q must have shape \(\*, 6\), got \(3, 7\)"):
+        model.q_to_pinocchio(torch.zeros(3, 7, dtype=F64))
+    assert model.q_to_pinocchio(torch.zeros(3, 6, dtype=torch.float32)).shape == (3, 6)
+    assert model.q_from_pinocchio(torch.zeros(6, dtype=F64)).shape == (6,)
+
+
+@pytest.mark.parametrize("kwargs, exc, pattern", [
+    (dict(dtype="float32"), TypeError, "dtype must be a floating point torch.dtype .*'float32'"),
+    (dict(dtype=torch.complex128), TypeError, "dtype must be a floating point torch.dtype"),
+    (dict(dtype=torch.int64), TypeError, "dtype must be a floating point torch.dtype"),
+    (dict(dtype=float), TypeError, "dtype must be a floating point torch.dtype"),
+    (dict(device="gpu0"), ValueError, "device 'gpu0' is not a valid device"),
+    (dict(device=1.5), TypeError, "device must be a torch.device, a device string or a device "
+                                  "index, got float"),
+    (dict(device=True), TypeError, "device must be a torch.device"),
+], ids=["str_dtype", "complex_dtype", "int_dtype", "python_type", "bad_device", "float_device",
+        "bool_device"])
+def test_model_to_argument_errors(kwargs, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        rb.torch_model("ur5").to(**kwargs)
+
+
+def test_model_to_accepts_device_strings_and_objects():
+    model = rb.torch_model("ur5")
+    for m in (model.to(device="cpu"), model.to(torch.float32, torch.device("cpu")),
+              model.to(dtype=torch.float32, device="cpu")):
+        assert m.device == torch.device("cpu")
+    assert model.to(torch.float32, "cpu").dtype == torch.float32
+
+
+@pytest.mark.parametrize("source", [None, 123, ["a.urdf"]], ids=["none", "int", "list"])
+def test_from_urdf_source_type(source):
+    with pytest.raises(TypeError, match="source must be a URDF file path .*or a URDF XML "
+                                        f"string, got {type(source).__name__}"):
+        Model.from_urdf(source)
+
+
+def test_from_urdf_flag_types():
+    with pytest.raises(TypeError, match="floating_base must be a bool, got 'yes'"):
+        Model.from_urdf(MERGE_URDF, floating_base="yes")
+    with pytest.raises(TypeError, match="check_inertia must be a bool, got 0"):
+        Model.from_urdf(MERGE_URDF, check_inertia=0)
+
+
+@pytest.mark.parametrize("pin_model", [None, "ur5", pin.Data], ids=["none", "str", "type"])
+def test_from_pinocchio_argument_type(pin_model):
+    with pytest.raises(TypeError, match="pin_model must be a pinocchio.Model, got"):
+        Model.from_pinocchio(pin_model)
+
+
 def test_builder_without_moving_joint():
     b = ModelBuilder()
     b.add_root("base")

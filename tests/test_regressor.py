@@ -11,7 +11,7 @@ import robots as rb
 import torch
 from torch.func import jacfwd
 
-from torchcmtm import inverse_dynamics
+from torchcmtm import Model, ModelBuilder, inverse_dynamics
 from torchcmtm.regressor import (
     inertia_from_parameters,
     inertial_parameters,
@@ -64,15 +64,15 @@ def test_link_regressor_is_the_rigid_body_equation():
     Ic = A @ A.mT
     M = inertia_matrix(m, c, Ic)
     f = (M @ vd[..., None] - motion_cross(v).mT @ M @ v[..., None])[..., 0]
-    pi = inertial_parameters(_FakeModel(m, c, Ic))                  # (n, 10)
+    pi = inertial_parameters(_one_link_model(m, c, Ic))            # (n, 10)
     close((link_regressor(v, vd) @ pi[..., None])[..., 0], f, 1e-14)
 
 
-class _FakeModel:
-    """Just the inertia attributes that :func:`inertial_parameters` reads."""
-
-    def __init__(self, mass, com, inertia):
-        self.mass, self.com, self.inertia = mass[:, None], com[:, None], inertia[:, None]
+def _one_link_model(mass, com, inertia) -> Model:
+    """A one-link model with the batch of bodies ``mass (n,)``, ``com``, ``inertia``."""
+    b = ModelBuilder()
+    b.add_joint("j", "base", "l", "revolute")
+    return b.build().replace(mass=mass[:, None], com=com[:, None], inertia=inertia[:, None])
 
 
 @pytest.mark.parametrize("name", ROBOTS)
@@ -156,8 +156,9 @@ def test_rotated_link_regressor_is_equivariant():
     c = torch.randn(3, generator=g, dtype=F64)
     A = torch.randn(3, 3, generator=g, dtype=F64)
     Ic = A @ A.T
-    pi = inertial_parameters(_FakeModel(m[None], c[None], Ic[None]))[0]
-    pi_rot = inertial_parameters(_FakeModel(m[None], (R @ c)[None], (R @ Ic @ R.T)[None]))[0]
+    pi = inertial_parameters(_one_link_model(m[None], c[None], Ic[None]))[0]
+    pi_rot = inertial_parameters(_one_link_model(m[None], (R @ c)[None],
+                                                   (R @ Ic @ R.T)[None]))[0]
 
     def rot6(x):
         return torch.cat((R @ x[:3], R @ x[3:]))
@@ -165,3 +166,51 @@ def test_rotated_link_regressor_is_equivariant():
     f = link_regressor(v, vd) @ pi
     f_rot = link_regressor(rot6(v), rot6(vd)) @ pi_rot
     close(f_rot, rot6(f), 1e-14)
+
+
+# --------------------------------------------------------------------------- argument checks
+
+
+@pytest.mark.parametrize("pi, exc, pattern", [
+    (torch.zeros(10, dtype=torch.long), TypeError,
+     r"pi must be a floating-point tensor of shape \(\*, 10 L\) with L >= 1, got a "
+     "torch.int64 tensor"),
+    (torch.zeros(10, dtype=torch.bool), TypeError, "pi must be a floating-point tensor"),
+    (torch.zeros(10, dtype=torch.complex128), TypeError, "pi must be a floating-point tensor"),
+    ([0.0] * 10, TypeError, "pi must be a floating-point tensor .*got list"),
+    (torch.tensor(1.0, dtype=F64), ValueError, r"pi must have shape \(\*, 10 L\) .*got \(\)"),
+    (torch.zeros(2, 0, dtype=F64), ValueError, r"pi must have shape .*got \(2, 0\)"),
+], ids=["long", "bool", "complex", "list", "0-d", "empty"])
+def test_inertia_from_parameters_argument_errors(pi, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        inertia_from_parameters(pi)
+
+
+def test_inertia_from_parameters_keeps_the_floating_dtype():
+    pi = inertial_parameters(rb.torch_model("panda")).float()
+    assert all(x.dtype == torch.float32 for x in inertia_from_parameters(pi))
+
+
+@pytest.mark.parametrize("model", [None, "panda", rb.TREES], ids=["none", "str", "dict"])
+def test_inertial_parameters_needs_a_model(model):
+    with pytest.raises(TypeError, match="model must be a torchcmtm.Model, got"):
+        inertial_parameters(model)
+
+
+@pytest.mark.parametrize("v, vd, exc, pattern", [
+    ([0.0] * 6, torch.zeros(6, dtype=F64), TypeError,
+     r"v must be a floating-point tensor of shape \(\*, 6\), got list"),
+    (torch.zeros(6, dtype=F64), torch.zeros(6, dtype=torch.long), TypeError,
+     "vd must be a floating-point tensor .*torch.int64"),
+    (torch.zeros(6, dtype=F64), torch.zeros(5, dtype=F64), ValueError,
+     r"vd must have shape \(\*, 6\), got \(5,\)"),
+    (torch.tensor(0.0, dtype=F64), torch.zeros(6, dtype=F64), ValueError,
+     r"v must have shape \(\*, 6\), got \(\)"),
+    (torch.zeros(6, dtype=F64), torch.zeros(6), TypeError,
+     "v and vd must have one dtype and device"),
+    (torch.zeros(2, 6, dtype=F64), torch.zeros(3, 6, dtype=F64), ValueError,
+     r"v and vd have batch shapes that do not broadcast: v \(2,\), vd \(3,\)"),
+], ids=["list", "long", "width", "0-d", "dtypes", "batch"])
+def test_link_regressor_argument_errors(v, vd, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        link_regressor(v, vd)

@@ -16,6 +16,7 @@ from torch.func import jacfwd, jacrev
 
 from torchcmtm import (
     ModelBuilder,
+    check_finite,
     coordinate_jet,
     inverse_dynamics,
     torque_jacobian,
@@ -435,3 +436,135 @@ def test_rollout_controller_and_gradients():
     empty = rollout(model, q0, qd0, torch.zeros(0, 2, dtype=F64), 1e-2)
     assert empty.q.shape == (1, 2) and empty.qdd.shape == (0, 2)
     assert math.isfinite(float(out[0][0]))
+
+
+# --------------------------------------------------------------------------- argument checks
+
+
+def _pendulum_state(batch=()):
+    model = _double_pendulum()
+    q0 = torch.full(batch + (2,), 0.3, dtype=F64)
+    return model, q0, torch.zeros_like(q0)
+
+
+def _zero_torque(k, q, qd):
+    return torch.zeros_like(qd)
+
+
+@pytest.mark.parametrize("n_steps, exc, pattern", [
+    (-1, ValueError, "n_steps must be >= 0, got -1"),
+    (2.5, TypeError, "n_steps must be an int, got 2.5"),
+    ("2", TypeError, "n_steps must be an int, got '2'"),
+    (True, TypeError, "n_steps must be an int, got True"),
+    (torch.tensor(2.0), TypeError, "n_steps must be an int"),
+], ids=["negative", "float", "str", "bool", "float_tensor"])
+def test_rollout_n_steps_is_checked(n_steps, exc, pattern):
+    model, q0, qd0 = _pendulum_state()
+    with pytest.raises(exc, match=pattern):
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=n_steps)
+    if exc is TypeError:                                     # also beside a tensor of torques
+        with pytest.raises(exc, match=pattern):
+            rollout(model, q0, qd0, torch.zeros(2, 2, dtype=F64), 1e-2, n_steps=n_steps)
+
+
+@pytest.mark.parametrize("dt, exc, pattern", [
+    (math.nan, ValueError, "dt must be a positive finite number, got nan"),
+    (math.inf, ValueError, "dt must be a positive finite number, got inf"),
+    (0.0, ValueError, "dt must be a positive finite number, got 0.0"),
+    (-0.01, ValueError, "dt must be a positive finite number, got -0.01"),
+    ("0.01", TypeError, "dt must be a positive number or a 0-d floating-point tensor, got "
+                        "'0.01'"),
+    ([0.01], TypeError, r"dt must be a positive number .*got \[0.01\]"),
+    (None, TypeError, "dt must be a positive number .*got None"),
+    (True, TypeError, "dt must be a positive number .*got True"),
+    (torch.full((1,), 0.01, dtype=F64), TypeError, r"dt must be .*shape \(1,\)"),
+    (torch.tensor(1), TypeError, r"dt must be .*dtype torch.int64"),
+], ids=["nan", "inf", "zero", "negative", "str", "list", "none", "bool", "vector_tensor",
+        "int_tensor"])
+def test_rollout_dt_is_checked(dt, exc, pattern):
+    model, q0, qd0 = _pendulum_state()
+    with pytest.raises(exc, match=pattern):
+        rollout(model, q0, qd0, _zero_torque, dt, n_steps=2)
+
+
+def test_rollout_tensor_dt_and_other_valid_steps():
+    """A 0-d tensor dt works (and carries a gradient); integer-like n_steps and dt work."""
+    model, q0, qd0 = _pendulum_state((3,))
+    ref = rollout(model, q0, qd0, _zero_torque, 0.01, n_steps=5)
+    dt = torch.tensor(0.01, dtype=F64, requires_grad=True)
+    traj = rollout(model, q0, qd0, _zero_torque, dt, n_steps=5)
+    close(traj.q.detach(), ref.q, 1e-15)
+    (grad,) = torch.autograd.grad(traj.q[..., -1, :].sum(), dt)
+    h = 1e-6
+    ends = [rollout(model, q0, qd0, _zero_torque, 0.01 + s, n_steps=5).q[..., -1, :].sum()
+            for s in (h, -h)]
+    close(grad, (ends[0] - ends[1]) / (2 * h), 1e-6)
+    for n in (np.int64(5), torch.tensor(5), 5):
+        close(rollout(model, q0, qd0, _zero_torque, np.float64(0.01), n_steps=n).q, ref.q, 0)
+    assert rollout(model, q0, qd0, _zero_torque, 1, n_steps=0).q.shape == (3, 1, 2)
+    with check_finite(), pytest.raises(ValueError, match="dt must be positive and finite"):
+        rollout(model, q0, qd0, _zero_torque, torch.tensor(math.nan, dtype=F64), n_steps=1)
+
+
+@pytest.mark.parametrize("case, exc, pattern", [
+    ("q0_width", ValueError, r"q0 must have shape \(\*B, 2\)"),
+    ("qd0_width", ValueError, r"qd0 must have shape \(\*B, 2\)"),
+    ("q0_list", TypeError, "q0 must be a torch.Tensor"),
+    ("qd0_dtype", TypeError, "qd0 has dtype torch.float32"),
+    ("tau_list", TypeError, r"tau must be a tensor of shape \(\*B, T, 2\) or a callable"),
+], ids=lambda x: x if isinstance(x, str) and " " not in x else "")
+def test_rollout_names_its_arguments(case, exc, pattern):
+    model, q0, qd0 = _pendulum_state()
+    tau = torch.zeros(3, 2, dtype=F64)
+    args = {"q0_width": (q0[:1], qd0, tau), "qd0_width": (q0, qd0[:1], tau),
+            "q0_list": ([0.3, 0.3], qd0, tau), "qd0_dtype": (q0, qd0.float(), tau),
+            "tau_list": (q0, qd0, [[0.0, 0.0]] * 3)}[case]
+    with pytest.raises(exc, match=pattern):
+        rollout(model, *args, 1e-2)
+
+
+def test_integrate_names_v():
+    model, q, _ = _pendulum_state()
+    with pytest.raises(ValueError, match=r"v must have shape \(\*B, 2\)"):
+        integrate(model, q, torch.zeros(3, dtype=F64))
+    with pytest.raises(TypeError, match="v must be a torch.Tensor"):
+        integrate(model, q, [0.0, 0.0])
+    with pytest.raises(ValueError, match=r"q, v and the model's parameters .*q \(2,\), "
+                                         r"v \(3,\)"):
+        integrate(model, torch.zeros(2, 2, dtype=F64), torch.zeros(3, 2, dtype=F64))
+
+
+TAU_BROADCAST = r"tau has batch shape \(3,\), which does not broadcast with the batch shape " \
+    r"\(2,\) of the state"
+FD_CALLS = {
+    "forward_dynamics": lambda m, q, qd, tau: forward_dynamics(m, q, qd, tau),
+    "derivatives": lambda m, q, qd, tau: forward_dynamics_derivatives(m, q, qd, tau),
+    "derivatives_q": lambda m, q, qd, tau: forward_dynamics_derivatives(m, q, qd, tau,
+                                                                        coords="q"),
+    "ad": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau),
+    "ad_plain": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau, analytical_grad=False),
+    "ad_q": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau, coords="q"),
+    "layer": lambda m, q, qd, tau: ForwardDynamics(m)(q, qd, tau),
+}
+
+
+@pytest.mark.parametrize("call", list(FD_CALLS))
+def test_tau_batch_that_does_not_broadcast(call):
+    model = rb.torch_model("solo12")
+    q, qd, tau = rb.random_state(model, 40, batch=(3,))
+    with pytest.raises(ValueError, match=TAU_BROADCAST):
+        FD_CALLS[call](model, q[:2], qd[:2], tau)
+    out = FD_CALLS[call](model, q[:1], qd[:1], tau)                       # (1,) with (3,)
+    assert (out if isinstance(out, torch.Tensor) else out.qdd).shape == (3, model.nv)
+
+
+def test_rollout_tau_batch_that_does_not_broadcast():
+    model, q0, qd0 = _pendulum_state((2,))
+    with pytest.raises(ValueError, match=r"tau has batch shape \(3,\), which does not "
+                                         r"broadcast with the batch shape \(2,\)"):
+        rollout(model, q0, qd0, torch.zeros(3, 4, 2, dtype=F64), 1e-2)
+    with pytest.raises(ValueError, match=r"tau\(k, q, qd\) has batch shape \(3,\), which does "
+                                         r"not broadcast with the batch shape \(2,\)"):
+        rollout(model, q0, qd0, lambda k, q, qd: torch.zeros(3, 2, dtype=F64), 1e-2, n_steps=2)
+    traj = rollout(model, q0[:1], qd0[:1], torch.zeros(3, 4, 2, dtype=F64), 1e-2)
+    assert traj.q.shape == (3, 5, 2)

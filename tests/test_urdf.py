@@ -243,6 +243,20 @@ def test_path_and_pathlike_sources(tmp_path: pathlib.Path) -> None:
     assert read_urdf(file) == read_urdf(str(file)) == read_urdf("\n  " + HAND_URDF)
 
 
+@pytest.mark.parametrize("source", [None, 123, 1.5, ["r.urdf"]],
+                         ids=["none", "int", "float", "list"])
+def test_source_type_is_checked(source: object) -> None:
+    with pytest.raises(TypeError, match="source must be a URDF file path \\(str or os.PathLike\\) "
+                                        f"or a URDF XML string, got {type(source).__name__}"):
+        read_urdf(source)  # type: ignore[arg-type]
+
+
+def test_bytes_path_source(tmp_path: pathlib.Path) -> None:
+    file = tmp_path / "hand.urdf"
+    file.write_text(HAND_URDF)
+    assert read_urdf(str(file).encode()) == read_urdf(file)
+
+
 def test_missing_file_names_the_path(tmp_path: pathlib.Path) -> None:
     missing = tmp_path / "nope.urdf"
     with pytest.raises(FileNotFoundError, match=re.escape(str(missing))):

@@ -9,6 +9,7 @@ samples to amortise its dispatch; peak memory then scales with the output.
 from __future__ import annotations
 
 import math
+import operator
 from typing import Callable
 
 import torch
@@ -51,6 +52,19 @@ def compile_options(device: torch.device | str = "cpu") -> dict[str, object]:
 def under_func_transform() -> bool:
     """Whether a ``torch.func`` transform (vmap, jacfwd, jacrev, ...) is tracing the call."""
     return torch._C._functorch.peek_interpreter_stack() is not None
+
+
+def check_chunk_size(chunk_size) -> int | None:
+    """``chunk_size`` as given (a positive int, or None for no chunking); TypeError or
+    ValueError otherwise (-1, the functions' "pick one", is resolved before)."""
+    if chunk_size is None:
+        return None
+    if isinstance(chunk_size, bool) or not hasattr(type(chunk_size), "__index__"):
+        raise TypeError(f"chunk_size must be a positive int, -1 or None, got {chunk_size!r}")
+    chunk_size = operator.index(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, -1 or None, got {chunk_size}")
+    return chunk_size
 
 
 def default_chunk(model) -> int | None:

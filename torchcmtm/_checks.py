@@ -8,7 +8,9 @@ checked and a ValueError names the offending argument.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import operator
+import reprlib
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -20,7 +22,8 @@ _CHECK_FINITE = [False]
 
 @contextlib.contextmanager
 def check_finite(enabled: bool = True) -> Iterator[None]:
-    """Within this context, non-finite q, qd, qdd (and gravity) raise ValueError."""
+    """Within this context, non-finite states (q, qd, qdd, tau, ...), gravity and external
+    wrenches passed to the public functions raise ValueError."""
     previous = _CHECK_FINITE[0]
     _CHECK_FINITE[0] = enabled
     try:
@@ -29,24 +32,57 @@ def check_finite(enabled: bool = True) -> Iterator[None]:
         _CHECK_FINITE[0] = previous
 
 
-def as_state(model, q, qd=None, qdd=None) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
+def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "qd", "qdd")
+             ) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
     """Validate ``q (*B, nq)``, ``qd``, ``qdd (*B, nv)`` against ``model``.
 
-    Missing ``qd``/``qdd`` are zeros.  Returns the tensors and the broadcast batch shape.
-    Raises TypeError for non-tensors and wrong dtypes/devices, ValueError for wrong shapes.
+    Missing ``qd``/``qdd`` are zeros; ``names`` are the caller's argument names, used in the
+    messages.  Returns the tensors and the broadcast batch shape.  Raises TypeError for a
+    ``model`` that is not a :class:`~torchcmtm.Model`, non-tensors and wrong dtypes/devices,
+    ValueError for wrong shapes.
     """
-    q = _tensor("q", q, model, model.nq)
-    qd = torch.zeros_like(q) if qd is None else _tensor("qd", qd, model, model.nv)
-    qdd = torch.zeros_like(qd) if qdd is None else _tensor("qdd", qdd, model, model.nv)
+    check_model(model)
+    given = [names[0]] + [n for n, x in zip(names[1:], (qd, qdd)) if x is not None]
+    q = _tensor(names[0], q, model, model.nq)
+    qd = torch.zeros_like(q) if qd is None else _tensor(names[1], qd, model, model.nv)
+    qdd = torch.zeros_like(qd) if qdd is None else _tensor(names[2], qdd, model, model.nv)
     try:
         batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1],
                                        model.R_off.shape[:-3], model.mass.shape[:-1])
     except RuntimeError:
+        shapes = dict(zip(names, (q, qd, qdd)))
         raise ValueError(
-            "q, qd, qdd and the model's parameters have batch shapes that do not broadcast: "
-            f"q {tuple(q.shape[:-1])}, qd {tuple(qd.shape[:-1])}, qdd {tuple(qdd.shape[:-1])}, "
-            f"model {tuple(model.R_off.shape[:-3])}") from None
+            f"{', '.join(given)} and the model's parameters have batch shapes that do not "
+            "broadcast: " + ", ".join(f"{n} {tuple(shapes[n].shape[:-1])}" for n in given)
+            + f", model {tuple(model.R_off.shape[:-3])}") from None
     return q, qd, qdd, batch
+
+
+def check_model(model) -> None:
+    """TypeError unless ``model`` is a :class:`~torchcmtm.Model` (a layer's
+    :class:`~torchcmtm.layers.ModelModule` gives one by ``module.model()``)."""
+    from .model import Model
+
+    if not isinstance(model, Model):
+        hint = "; call module.model() for the Model it holds" if hasattr(model, "model") else ""
+        raise TypeError(f"model must be a torchcmtm.Model, got {type(model).__name__}{hint}")
+
+
+def as_index(name: str, x, n: int, of: str = "items") -> int:
+    """An index into ``n`` items (``of`` names them in messages) from a Python or NumPy
+    integer or a 0-d integer tensor; negative ones count from the end, as in Python.  Raises
+    TypeError for anything else (bools and floats included) and IndexError outside
+    ``[-n, n)``."""
+    if isinstance(x, Tensor) and (x.ndim != 0 or x.is_floating_point() or x.is_complex()
+                                  or x.dtype == torch.bool):
+        raise TypeError(f"{name} must be an integer index, got a tensor of shape "
+                        f"{tuple(x.shape)} and dtype {x.dtype}")
+    if isinstance(x, bool) or (not isinstance(x, Tensor) and not hasattr(x, "__index__")):
+        raise TypeError(f"{name} must be an integer index (or a name), got {x!r}")
+    i = operator.index(x) if not isinstance(x, Tensor) else int(x)
+    if not -n <= i < n:
+        raise IndexError(f"{name} = {i} is out of range for {n} {of}")
+    return i % n
 
 
 def _tensor(name: str, x, model, n: int) -> Tensor:
@@ -60,16 +96,62 @@ def _tensor(name: str, x, model, n: int) -> Tensor:
     if x.ndim < 1 or x.shape[-1] != n:
         raise ValueError(f"{name} must have shape (*B, {n}) for model {model.name!r}, "
                          f"got {tuple(x.shape)}")
+    check_values(name, x)
+    return x
+
+
+def check_values(name: str, x: Tensor) -> None:
+    """Under :func:`check_finite`, ValueError if ``x`` has NaN or Inf entries."""
     if _CHECK_FINITE[0] and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or Inf values (check_finite is enabled)")
-    return x
+
+
+def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "items"
+               ) -> list[int]:
+    """Indices in ``[0, n)`` from one index or name, or an ordered sequence of them (list,
+    tuple, range, 1-d tensor or array); names are looked up by ``by_name``, integers go
+    through :func:`as_index`."""
+    ndim = getattr(x, "ndim", None)
+    if isinstance(x, str) or (ndim == 0 if ndim is not None else hasattr(type(x), "__index__")):
+        return [by_name(x) if isinstance(x, str) else as_index(name, x, n, of)]
+    if isinstance(x, (set, frozenset, dict)) or not hasattr(x, "__iter__"):
+        raise TypeError(f"{name} must be an index, a name or an ordered sequence of them, "
+                        f"got {type(x).__name__}")
+    return [by_name(v) if isinstance(v, str) else as_index(f"{name}[{k}]", v, n, of)
+            for k, v in enumerate(x)]
+
+
+def check_floating(name: str, x, shape: str, last: int | None = None) -> None:
+    """TypeError unless ``x`` is a real floating-point tensor, ValueError unless its last
+    dimension is ``last`` (with None, a positive multiple of 10: inertial parameters);
+    ``shape`` describes the expected shape in the messages."""
+    if not isinstance(x, Tensor) or not x.is_floating_point():
+        got = f"a {x.dtype} tensor" if isinstance(x, Tensor) else type(x).__name__
+        raise TypeError(f"{name} must be a floating-point tensor of shape {shape}, got {got}")
+    n = x.shape[-1] if x.ndim else -1
+    if not (n == last if last is not None else n > 0 and n % 10 == 0):
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
 
 
 def as_vector(name: str, x, model, n: int) -> Tensor:
     """A tensor ``(*, n)`` in the model's dtype/device from a tensor or a sequence."""
     if not isinstance(x, Tensor):
-        x = constant_tensor(x, model.dtype, model.device)
+        try:
+            x = constant_tensor(x, model.dtype, model.device)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"{name} must be a tensor or a sequence of {n} numbers, "
+                            f"got {reprlib.repr(x)}") from None
     return _tensor(name, x, model, n)
+
+
+def check_broadcast(name: str, shape: torch.Size, batch: torch.Size) -> None:
+    """ValueError unless the batch shape ``shape`` of argument ``name`` broadcasts with the
+    state's batch shape ``batch`` (shapes only: no tensor data is read)."""
+    try:
+        torch.broadcast_shapes(shape, batch)
+    except RuntimeError:
+        raise ValueError(f"{name} has batch shape {tuple(shape)}, which does not broadcast "
+                         f"with the batch shape {tuple(batch)} of the state") from None
 
 
 _SEQUENCES = SharedCache(64)

@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ._checks import as_state, check_broadcast, check_values
 from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
 from .model import Model
 from .spatial import A_invT_vec, cross_motion_T, inertia_apply, inertia_transform
@@ -44,8 +45,10 @@ def world_inertias(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tenso
     return m.expand(kin.R.shape[:-2]), h, Ibar
 
 
-def check_f_ext(model: Model, f_ext) -> Tensor | None:
-    """Validate external link wrenches ``(*B, L, 6)`` (or None)."""
+def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None) -> Tensor | None:
+    """Validate external link wrenches ``(*B, L, 6)`` (or None); with ``batch``, the state's
+    batch shape, a batch that does not broadcast with it is refused.  Under
+    :func:`~torchcmtm.check_finite`, non-finite wrenches are too."""
     if f_ext is None:
         return None
     if not isinstance(f_ext, Tensor) or f_ext.ndim < 2 or f_ext.shape[-2:] != (model.n_links, 6):
@@ -55,6 +58,9 @@ def check_f_ext(model: Model, f_ext) -> Tensor | None:
     if f_ext.dtype != model.dtype or f_ext.device != model.device:
         raise TypeError(f"f_ext must have the model's dtype {model.dtype} and device "
                         f"{model.device}, got {f_ext.dtype} on {f_ext.device}")
+    if batch is not None:
+        check_broadcast("f_ext", f_ext.shape[:-2], batch)
+    check_values("f_ext", f_ext)
     return f_ext
 
 
@@ -100,8 +106,9 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``,
         ``f_joint`` equals ``data.f``.
     """
-    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
-    f_link = link_forces(model, kin.v, kin.vd, check_f_ext(model, f_ext))
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    f_link = link_forces(model, kin.v, kin.vd, check_f_ext(model, f_ext, batch))
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
     return Dynamics(tau, f_joint, f_link, kin)

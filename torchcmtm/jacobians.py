@@ -44,8 +44,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._batching import default_chunk, in_chunks, under_func_transform
-from ._checks import as_state, as_vector, constant_tensor
+from ._batching import check_chunk_size, default_chunk, in_chunks, under_func_transform
+from ._checks import as_state, as_vector, check_broadcast, constant_tensor, index_list
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext
 from .kinematics import (
@@ -53,6 +53,7 @@ from .kinematics import (
     WorldMotion,
     ancestor_sum,
     base_acceleration,
+    check_kinematics,
     subtree_sum,
     world_motion,
 )
@@ -239,6 +240,7 @@ def composite_blocks(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Ten
 
     Returns three (*B, L, 6, 6) tensors; ``A_j^T M^w A_j`` is the paper's local ``M^_j``.
     """
+    check_kinematics(model, kin)
     nu = A_vec(kin.R, kin.p, kin.v)
     H, _ = _composite(model, kin.R, kin.p, nu)
     M = 0.5 * H[..., 3:]
@@ -368,12 +370,7 @@ def _split(x: Tensor) -> Jacobian:
 def _link_selection(model: Model, links) -> Tensor:
     if links is None:
         return torch.arange(model.n_links, device=model.device)
-    if isinstance(links, (int, str)):
-        links = [links]
-    idx = [model.link_index(x) if isinstance(x, str) else int(x) for x in links]
-    bad = [i for i in idx if not 0 <= i < model.n_links]
-    if bad:
-        raise IndexError(f"links: indices {bad} out of range for {model.n_links} links")
+    idx = index_list("links", links, model.n_links, model.link_index, "links")
     return constant_tensor(idx, torch.long, model.device)
 
 
@@ -533,6 +530,7 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     factor uses the 6D motion cross ``[psi .]``.  q (*B, nq), qd, qdd (*B, nv) are the
     library's state (qd = psi, qdd = psidot); qdot, qddot are recovered from them.
     """
+    q, qd, qdd, _ = as_state(model, q, qd, qdd)
     groups = _jet_groups(model, q, qd, qdd)
     if not groups:
         return None
@@ -600,7 +598,7 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
     (ERRATA sec. 6); for a free root ``psi = [R^T pdot; J_r rdot]`` and its derivative;
     revolute and prismatic joints are unchanged.  q, qdot, qddot (*B, nq) -> (*B, nv) twice.
     """
-    q, qdot, qddot, _ = as_state(model, q, qdot, qddot)
+    q, qdot, qddot, _ = as_state(model, q, qdot, qddot, names=("q", "qdot", "qddot"))
     batch = torch.broadcast_shapes(q.shape[:-1], qdot.shape[:-1], qddot.shape[:-1])
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
     return _velocities(qdot, qddot, _rate_jets(model, q, qdot, qddot, second=False))
@@ -639,8 +637,8 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         :class:`Jacobian`, each field ``(*B, n_links, 18, nv)``.
     """
     _check_coords(coords)
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
     sel = _link_selection(model, links)
     C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
     R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
@@ -672,8 +670,8 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     :class:`Jacobian`, each ``(*B, n_links, 6, nv)``.
     """
     _check_coords(coords)
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
     sel = _link_selection(model, links)
     H = _force_blocks(_link_quantities(model, wm.R, wm.p, wm.nu))
     blocks = _pair_blocks(model, sel, H, _flat_columns(_force_columns(model, wm)))
@@ -693,11 +691,15 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     each ``(*B, n_links, 6, nv)``, local link frames.
     """
     _check_coords(coords)
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity))
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    f_ext = check_f_ext(model, f_ext, batch)
+    if f_ext is not None:                     # its batch dims may extend the state's
+        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+        q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
+    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
     sel = _link_selection(model, links)
     C = _force_columns(model, wm)
-    H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, check_f_ext(model, f_ext))
+    H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
     blocks = _pair_blocks(model, sel, H, _flat_columns(C))
     desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
     Psi = _flat_columns(_descendant_columns(wm.a, C, model.per_dof(H, -3),
@@ -725,12 +727,13 @@ def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravi
     -1 picks :func:`~torchcmtm._batching.default_chunk`; ``out_shape`` as
     :func:`~torchcmtm._batching.in_chunks`.
     """
-    g, f_ext = base_acceleration(model, gravity), check_f_ext(model, f_ext)
+    g, f_ext = base_acceleration(model, gravity, batch), check_f_ext(model, f_ext, batch)
     if g is not None:
         batch = torch.broadcast_shapes(batch, g.shape[:-1])
     if f_ext is not None:
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
-    chunk = default_chunk(model) if chunk_size == -1 else chunk_size
+    chunk = default_chunk(model) if chunk_size == -1 else check_chunk_size(chunk_size)
+    vectors = {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}  # views
     return in_chunks(run, model, dict(vectors, base_acc=g, f_ext=f_ext),
                      dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk,
                      out_shape)
@@ -754,7 +757,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             joint velocity, its derivative) or ``"q"``: the user's (q, qdot, qddot), with
             ``qdot`` the time derivative of the rotation-vector coordinates
             (:func:`velocity_from_qdot` gives the matching ``qd``, ``qdd``).
-        rows: joints (indices in model order or names) whose torque rows are wanted; only
+        rows: joints (indices in model order, negative ones from the end, or names) whose
+            torque rows are wanted, one or a sequence; only
             their DoF rows are returned, ``(*B, n_rows, nv)``, each in O(N).
         chunk_size: samples per chunk of the flattened batch; -1 picks a cache-friendly size
             on CPU (no chunking on GPUs), None disables chunking.
@@ -764,7 +768,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     anc, desc = model.anc_cols, None if model.is_chain else model.desc_cols
     r = dofs = None                                            # all rows
     if rows is not None:
-        joints = [rows] if isinstance(rows, (int, str)) else list(rows)
+        joints = index_list("rows", rows, model.n_links, model.joint_index, "joints")
         dofs = [d for j in joints for d in model.joint_dofs(j)]
         r = constant_tensor(dofs, torch.long, model.device)
         anc, desc = anc[r], None if desc is None else desc[r]
@@ -849,6 +853,7 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     grad = as_vector("grad", grad, model, model.nv)
+    check_broadcast("grad", grad.shape[:-1], batch)
     batch = torch.broadcast_shapes(batch, grad.shape[:-1])
 
     def run(model, q, qd, qdd, base_acc, f_ext, grad):

@@ -9,6 +9,7 @@ per tree depth, all links of a level at once.
 
 from __future__ import annotations
 
+import reprlib
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -16,7 +17,7 @@ import torch
 from torch import Tensor
 
 from ._batching import under_func_transform
-from ._checks import as_state, as_vector, constant_tensor
+from ._checks import as_state, as_vector, check_broadcast, constant_tensor
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
 
@@ -320,17 +321,45 @@ def forward_kinematics(model: Model, q: Tensor, qd: Tensor | None = None,
     return kinematics(model, q, qd, qdd, None)
 
 
-def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameMotion:
+def frame_names(model: Model, frames: Sequence[str] | str) -> tuple[str, ...]:
+    """``frames`` (one name or a sequence of them) checked against the model's frames:
+    TypeError for other values, ValueError for none, KeyError for unknown names."""
+    if isinstance(frames, str):
+        frames = (frames,)
+    if not isinstance(frames, Sequence) or not all(isinstance(f, str) for f in frames):
+        raise TypeError(f"frames must be a frame name or a sequence of them, got "
+                        f"{reprlib.repr(frames)}")
+    if not frames:
+        raise ValueError("frames must name at least one frame")
+    missing = [f for f in frames if f not in model.frames]
+    if missing:
+        raise KeyError(f"frames: unknown frame names {missing}; known frames: "
+                       f"{sorted(model.frames)}")
+    return tuple(frames)
+
+
+def check_kinematics(model: Model, kin) -> None:
+    """TypeError unless ``kin`` is a :class:`Kinematics`, ValueError unless of ``model``'s
+    links (its link count, dtype and device)."""
+    if not isinstance(kin, Kinematics):
+        raise TypeError(f"kin must be the Kinematics of forward_kinematics, got "
+                        f"{type(kin).__name__}")
+    if kin.R.shape[-3:] != (model.n_links, 3, 3) or kin.R.dtype != model.dtype \
+            or kin.R.device != model.device:
+        raise ValueError(f"kin must be of model {model.name!r} ({model.n_links} links, "
+                         f"{model.dtype} on {model.device}), got kinematics of "
+                         f"{kin.R.shape[-3]} links, {kin.R.dtype} on {kin.R.device}")
+
+
+def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> FrameMotion:
     """Pose, local velocity and acceleration of named frames from link kinematics.
 
     A frame rigidly attached to link l at ``(R_f, p_f)`` has ``X_f = X_l X(A_f, 0, 0)``, so
     ``v_f = A_f^{-1} v_l`` and ``vd_f = A_f^{-1} vd_l`` (eqs. 46, 48 with no joint motion).
     Frames on the world (a fixed root's merged links) are at rest.
     """
-    missing = [f for f in frames if f not in model.frames]
-    if missing:
-        raise KeyError(f"unknown frame names {missing}; known frames: {sorted(model.frames)}")
-    fr = [model.frames[f] for f in frames]
+    check_kinematics(model, kin)
+    fr = [model.frames[f] for f in frame_names(model, frames)]
     dt, dev = kin.R.dtype, kin.R.device
     Rf = torch.stack([f.R for f in fr]).to(dt)
     pf = torch.stack([f.p for f in fr]).to(dt)
@@ -350,11 +379,15 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str]) -> FrameM
                        v.expand(batch + v.shape[-2:]), vd.expand(batch + vd.shape[-2:]))
 
 
-def base_acceleration(model: Model, gravity) -> Tensor | None:
-    """Base CMTM acceleration ``[-g; 0]`` (ERRATA sec. 7.5) from gravity (*, 3), or None."""
+def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) -> Tensor | None:
+    """Base CMTM acceleration ``[-g; 0]`` (ERRATA sec. 7.5) from gravity (*, 3), or None;
+    with ``batch``, the state's batch shape, a gravity batch that does not broadcast with
+    it is refused."""
     if gravity is None:
         return None
     g = as_vector("gravity", gravity, model, 3)
+    if batch is not None:
+        check_broadcast("gravity", g.shape[:-1], batch)
     return torch.cat((-g, torch.zeros_like(g)), dim=-1)
 
 

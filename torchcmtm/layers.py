@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ._checks import as_state, as_vector
+from ._checks import as_state, as_vector, check_model, index_list
 from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
     COORDS,
@@ -43,6 +43,7 @@ from .kinematics import (
     base_acceleration,
     forward_kinematics,
     frame_motion,
+    frame_names,
     link_poses,
     world_motion_at,
 )
@@ -68,8 +69,12 @@ class ModelModule(nn.Module):
 
     def __init__(self, model: Model, learnable: Sequence[str] = ()):
         super().__init__()
+        check_model(model)
         if isinstance(learnable, str):
             learnable = (learnable,)
+        if not isinstance(learnable, Sequence) or not all(isinstance(x, str) for x in learnable):
+            raise TypeError(f"learnable must be a parameter name or a sequence of them (some "
+                            f"of {list(PARAMS)}), got {learnable!r}")
         unknown = sorted(set(learnable) - set(PARAMS))
         if unknown:
             raise ValueError(f"learnable: unknown parameters {unknown}; expected some of "
@@ -201,6 +206,8 @@ def _state_vjp(model: Model, coords: str, q: Tensor, gravity: Tensor | None,
     rotation-vector entries of q; with coords "q" the jet chains the whole product
     (:func:`~torchcmtm.jacobians._vjp_to_q_coords`).
     """
+    batch = g.shape[:-1]                  # the torques': f_ext may extend the state's batch
+    R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
     wm = world_motion_at(model, R, p, psi, psid, base_acceleration(model, gravity))
     vjp = _vjp_tangent(model, wm, check_f_ext(model, f_ext), g)
     if coords == "q":
@@ -411,14 +418,7 @@ class ForwardKinematics(nn.Module):
     def __init__(self, model: Model | ModelModule, frames: Sequence[str] | None = None):
         super().__init__()
         self.robot = _robot(model)
-        if frames is not None:
-            frames = (frames,) if isinstance(frames, str) else tuple(frames)
-            known = self.robot.model().frames
-            missing = [f for f in frames if f not in known]
-            if missing or not frames:
-                raise KeyError(f"frames: unknown or no frame names {missing}; known frames: "
-                               f"{sorted(known)}")
-        self.frames = frames
+        self.frames = None if frames is None else frame_names(self.robot.model(), frames)
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None
                 ) -> Kinematics | FrameMotion:
@@ -446,7 +446,10 @@ class TorqueJacobian(nn.Module):
                  rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY):
         super().__init__()
         self.robot = _robot(model)
-        self.coords, self.rows = _check_coords(coords), rows
+        model = self.robot.model()
+        self.coords = _check_coords(coords)
+        self.rows = None if rows is None else \
+            index_list("rows", rows, model.n_links, model.joint_index, "joints")
         self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -39,6 +40,7 @@ import torch
 from torch import Tensor
 
 from ._cache import SharedCache
+from ._checks import as_index, check_floating
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -358,8 +360,10 @@ class Model:
         return self.joint_index(name)
 
     def joint_dofs(self, joint: int | str) -> range:
-        """Range of v (and q) indices of one joint."""
-        i = self.joint_index(joint) if isinstance(joint, str) else int(joint)
+        """Range of v (and q) indices of one joint: its name or its index in model order
+        (an integer; negative ones count from the end)."""
+        i = self.joint_index(joint) if isinstance(joint, str) else \
+            as_index("joint", joint, self.n_links, "joints")
         return range(self.v_start[i], self.v_start[i] + self.link_nv[i])
 
     def parameters(self) -> dict[str, Tensor]:
@@ -398,9 +402,20 @@ class Model:
         return self._remake(lambda name, t: params.get(name, t))
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> Model:
-        """A copy with every tensor moved to ``dtype`` (floating) and ``device``."""
-        if dtype is not None and not dtype.is_floating_point:
-            raise TypeError(f"Model.to: dtype must be a floating point type, got {dtype}")
+        """A copy with every tensor moved to ``dtype`` (a floating torch.dtype) and ``device``
+        (a torch.device, a device string such as ``"cuda:0"`` or a CUDA index)."""
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"Model.to: dtype must be a floating point torch.dtype (e.g. "
+                            f"torch.float32), got {dtype!r}")
+        if device is not None:
+            if isinstance(device, bool) or not isinstance(device, (str, int, torch.device)):
+                raise TypeError(f"Model.to: device must be a torch.device, a device string or "
+                                f"a device index, got {type(device).__name__}")
+            try:
+                device = torch.device(device)
+            except (RuntimeError, ValueError) as e:
+                raise ValueError(f"Model.to: device {device!r} is not a valid device: {e}"
+                                 ) from None
         return self._remake(lambda name, t: t.to(dtype=dtype, device=device))
 
     def _remake(self, fn) -> Model:
@@ -420,12 +435,19 @@ class Model:
 
     # --- Pinocchio configuration interop ------------------------------------------------
 
+    def _nq_pinocchio(self) -> int:
+        """Size of Pinocchio's configuration: 4 per spherical joint, 7 per free joint, 2 per
+        continuous joint, 1 per other joint."""
+        return sum(4 if t == JointType.SPHERICAL else 7 if t == JointType.FREE else
+                   2 if c else 1 for t, c in zip(self.joint_types, self.continuous))
+
     def q_to_pinocchio(self, q: Tensor) -> Tensor:
         """Our q (*, nq) to Pinocchio's configuration (*, pin_model.nq).
 
         Spherical and free joints use quaternions ``(x, y, z, w)`` there; continuous joints
         (Pinocchio's unbounded revolute) use ``(cos q, sin q)``.
         """
+        check_floating("q", q, f"(*, {self.nq})", self.nq)
         parts = []
         for i, t in enumerate(self.joint_types):
             qi = q[..., self.v_start[i]:self.v_start[i] + self.link_nv[i]]
@@ -441,6 +463,8 @@ class Model:
 
     def q_from_pinocchio(self, q_pin: Tensor) -> Tensor:
         """Pinocchio's configuration (*, pin_model.nq) to our q (*, nq)."""
+        n_pin = self._nq_pinocchio()
+        check_floating("q_pin", q_pin, f"(*, {n_pin})", n_pin)
         parts, k = [], 0
         for i, t in enumerate(self.joint_types):
             if t == JointType.SPHERICAL:
@@ -474,8 +498,11 @@ class Model:
         """
         from .urdf import read_urdf
 
+        _check_bool("from_urdf", "floating_base", floating_base)
+        _check_bool("from_urdf", "check_inertia", check_inertia)
         tree = read_urdf(source, mimic=mimic, check_inertia=check_inertia)
-        b = ModelBuilder(name=tree.name)
+        # an inertia accepted by read_urdf(check_inertia=False) was warned about there
+        b = ModelBuilder(name=tree.name, check_inertia=check_inertia)
 
         def inertia_of(link_name):
             lk = tree.links[link_name]
@@ -508,6 +535,9 @@ class Model:
         import numpy as np
         import pinocchio as pin
 
+        if not isinstance(pin_model, pin.Model):
+            raise TypeError(f"from_pinocchio: pin_model must be a pinocchio.Model, got "
+                            f"{type(pin_model).__name__}")
         names, parents, types, axes, Rs, ps, masses, coms, inertias, cont = ([] for _ in
                                                                              range(10))
         lower, upper, vlim, tlim = [], [], [], []
@@ -602,6 +632,68 @@ class Model:
                    lim(vlim), lim(tlim), cont, name=pin_model.name or "robot")
 
 
+# --- argument checks of the builder (it runs once per model: values may be read) -------------
+
+
+def _check_str(where: str, arg: str, x) -> None:
+    if not isinstance(x, str):
+        raise TypeError(f"{where}: {arg} must be a str, got {type(x).__name__}")
+
+
+def _check_bool(where: str, arg: str, x) -> None:
+    if not isinstance(x, bool):
+        raise TypeError(f"{where}: {arg} must be a bool, got {x!r}")
+
+
+def _real(where: str, arg: str, x, none: bool = False) -> float | None:
+    """``x`` as a float: a Python or NumPy real number or a 0-d real tensor (not a bool)."""
+    if x is None and none:
+        return None
+    kind = getattr(getattr(x, "dtype", None), "kind", None)              # NumPy
+    if isinstance(x, Tensor):
+        ok = x.ndim == 0 and not x.is_complex() and x.dtype != torch.bool
+    elif kind is not None:
+        ok = getattr(x, "ndim", None) == 0 and kind in "fiu"
+    else:
+        ok = isinstance(x, numbers.Real) and not isinstance(x, bool)
+    if not ok:
+        raise TypeError(f"{where}: {arg} must be a real number{' or None' if none else ''}, "
+                        f"got {x!r}")
+    return float(x)
+
+
+def _array(where: str, arg: str, x, shape: tuple[int, ...]) -> Tensor:
+    """``x`` (a sequence, NumPy array or tensor of real numbers) as a new float64 tensor of
+    ``shape`` with finite entries."""
+    what = "3 numbers" if shape == (3,) else "a 3x3 matrix of numbers"
+    kind = getattr(getattr(x, "dtype", None), "kind", None)              # NumPy arrays
+    if isinstance(x, (str, bytes)) or (isinstance(x, Tensor) and (
+            x.is_complex() or x.dtype == torch.bool)) or kind not in (None, "f", "i", "u"):
+        raise TypeError(f"{where}: {arg} must be {what} (a sequence, array or tensor of shape "
+                        f"{shape}), got {x!r}")
+    try:
+        t = torch.as_tensor(x, dtype=torch.float64).clone()
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{where}: {arg} must be {what} (a sequence, array or tensor of shape "
+                        f"{shape}), got {x!r}") from None
+    if t.shape != shape:
+        raise ValueError(f"{where}: {arg} must have shape {shape}, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{where}: {arg} must be finite, got {t.tolist()}")
+    return t
+
+
+def _rotation(where: str, arg: str, x) -> Tensor:
+    """``x`` checked to be a rotation matrix (``R^T R = I``, ``det R = 1`` within 1e-6)."""
+    R = _array(where, arg, x, (3, 3))
+    err = float((R.mT @ R - torch.eye(3, dtype=torch.float64)).abs().max())
+    det = float(torch.linalg.det(R))
+    if err > 1e-6 or abs(det - 1) > 1e-6:
+        raise ValueError(f"{where}: {arg} must be a rotation matrix (R^T R = I and det R = +1 "
+                         f"within 1e-6), got {R.tolist()} (det {det:.6g})")
+    return R
+
+
 class ModelBuilder:
     """Build a :class:`Model` joint by joint.
 
@@ -619,10 +711,19 @@ class ModelBuilder:
     and ``fixed`` (merged into the parent; its child link stays a named frame).  Offsets
     ``p``, ``R`` place the joint frame in the parent link frame; inertias (``mass``, ``com``,
     ``inertia`` about the centre of mass) are in the child link frame.
+
+    Every argument is checked when it is given (ValueError/TypeError naming it): vectors
+    ``(3,)`` and matrices ``(3, 3)`` finite, ``R`` a rotation (``R^T R = I``, ``det R = 1``
+    within 1e-6), ``mass >= 0``, ``inertia`` symmetric, positive semi-definite and obeying the
+    triangle inequality (the rule of :func:`~torchcmtm.urdf.read_urdf`; ``check_inertia=False``
+    accepts inertias that fail the last two), ``lower <= upper``, limits ``>= 0``.
     """
 
-    def __init__(self, name: str = "robot"):
+    def __init__(self, name: str = "robot", check_inertia: bool = True):
+        _check_str("ModelBuilder", "name", name)
+        _check_bool("ModelBuilder", "check_inertia", check_inertia)
         self.name = name
+        self.check_inertia = check_inertia
         self._placement: dict[str, tuple[int, Tensor, Tensor]] = {}  # link -> (link idx, R, p)
         self._names, self._links, self._parents, self._types = [], [], [], []
         self._axes, self._R, self._p, self._cont = [], [], [], []
@@ -630,56 +731,106 @@ class ModelBuilder:
         self._frames: dict[str, Frame] = {}
         self._lower, self._upper, self._vlim, self._tlim = [], [], [], []
 
-    @staticmethod
-    def _t(x, shape) -> Tensor:
-        t = torch.as_tensor(x, dtype=torch.float64).clone()
-        if t.shape != shape:
-            raise ValueError(f"expected shape {tuple(shape)}, got {tuple(t.shape)}")
-        return t
+    def _body(self, where: str, mass, com, inertia) -> Tensor:
+        """The checked spatial inertia (6, 6) of ``mass``, ``com``, ``inertia`` (about the COM)."""
+        m = _real(where, "mass", mass)
+        if not math.isfinite(m):
+            raise ValueError(f"{where}: mass must be a finite number, got {m}")
+        if m < 0:
+            raise ValueError(f"{where}: mass must be >= 0, got negative mass {m}")
+        c = _array(where, "com", com, (3,))
+        if inertia is None:
+            I_c = torch.zeros(3, 3, dtype=torch.float64)
+        else:
+            I_c = _array(where, "inertia", inertia, (3, 3))
+            scale = float(I_c.abs().max())
+            if float((I_c - I_c.mT).abs().max()) > 1e-9 * scale:
+                raise ValueError(f"{where}: inertia must be a symmetric matrix, got "
+                                 f"{I_c.tolist()}")
+            if self.check_inertia:
+                from .urdf import _inertia_problem
+
+                problem = _inertia_problem(tuple(float(I_c[i, j]) for i, j in
+                                                ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))))
+                if problem is not None:
+                    raise ValueError(f"{where}: inertia is not physically consistent: "
+                                     f"{problem}; build with ModelBuilder(check_inertia=False) "
+                                     "to accept it")
+        return inertia_matrix(torch.tensor(m, dtype=torch.float64), c, I_c)
 
     def add_root(self, link: str, floating: bool = False, mass: float = 0.0, com=(0, 0, 0),
                  inertia=None) -> None:
         """Declare the root link; ``floating=True`` gives it a free joint ``root_joint``."""
+        _check_str("add_root", "link", link)
+        _check_bool("add_root", "floating", floating)
         if self._placement:
             raise ValueError("add_root: the root is already declared")
+        # checked here also for a fixed root, whose inertia does not enter the model
+        self._body(f"add_root {link!r}", mass, com, inertia)
         eye = torch.eye(3, dtype=torch.float64)
-        self._placement[link] = (-1, eye, torch.zeros(3, dtype=torch.float64))
-        self._frames[link] = Frame(link, -1, eye, torch.zeros(3, dtype=torch.float64))
         if floating:
-            del self._placement[link]
-            del self._frames[link]
             self._placement["__world__"] = (-1, eye, torch.zeros(3, dtype=torch.float64))
             self.add_joint("root_joint", "__world__", link, "free", mass=mass, com=com,
                            inertia=inertia)
+            return
+        self._placement[link] = (-1, eye, torch.zeros(3, dtype=torch.float64))
+        self._frames[link] = Frame(link, -1, eye, torch.zeros(3, dtype=torch.float64))
 
     def add_joint(self, name: str, parent: str, child: str, type: str, axis=(0, 0, 1),
                   p=(0, 0, 0), R=None, mass: float = 0.0, com=(0, 0, 0), inertia=None,
                   lower: float | None = None, upper: float | None = None,
                   velocity_limit: float | None = None,
                   effort_limit: float | None = None) -> None:
-        """Add a joint from link ``parent`` to a new link ``child``; see the class doc."""
-        if not self._placement:
-            self.add_root(parent)
-        if parent not in self._placement:
+        """Add a joint from link ``parent`` to a new link ``child``; see the class doc.
+
+        ``lower``, ``upper`` bound revolute and prismatic joints (ignored for the others);
+        a ``velocity_limit`` or ``effort_limit`` that is None or 0 means none (+inf).
+        """
+        _check_str("add_joint", "name", name)
+        where = f"add_joint {name!r}"
+        for arg, x in (("parent", parent), ("child", child), ("type", type)):
+            _check_str(where, arg, x)
+        if self._placement and parent not in self._placement:
             raise KeyError(f"add_joint {name!r}: parent link {parent!r} does not exist; known "
                            f"links: {sorted(self._placement)}")
-        if child in self._placement:
+        if child in self._placement or (not self._placement and child == parent):
             raise ValueError(f"add_joint {name!r}: link {child!r} already exists")
         if name in self._names:
             raise ValueError(f"add_joint: joint name {name!r} is used twice")
         if type not in _TYPE_NAMES and type != "fixed":
             raise ValueError(f"add_joint {name!r}: unsupported joint type {type!r}; expected "
                              f"one of {sorted(_TYPE_NAMES) + ['fixed']}")
-        R = torch.eye(3, dtype=torch.float64) if R is None else self._t(R, (3, 3))
-        p = self._t(p, (3,))
+        jt = _TYPE_NAMES.get(type)
+        R = torch.eye(3, dtype=torch.float64) if R is None else _rotation(where, "R", R)
+        p = _array(where, "p", p, (3,))
+        M = self._body(where, mass, com, inertia)
+        ax = torch.zeros(3, dtype=torch.float64)        # the axis of the 1-DoF joints only
+        if jt in (JointType.REVOLUTE, JointType.PRISMATIC):
+            ax = _array(where, "axis", axis, (3,))
+            n = torch.linalg.norm(ax)
+            if n < 1e-12:
+                raise ValueError(f"add_joint {name!r}: axis must be a non-zero finite vector, "
+                                 f"got {ax.tolist()}")
+            ax = ax / n
+        lo, hi = (_real(where, arg, x, none=True) for arg, x in (("lower", lower),
+                                                                 ("upper", upper)))
+        for arg, x in (("lower", lo), ("upper", hi)):
+            if x is not None and math.isnan(x):
+                raise ValueError(f"{where}: {arg} must be a number, got nan")
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError(f"{where}: lower = {lo} is greater than upper = {hi}")
+        vlim, tlim = (_real(where, arg, x, none=True) for arg, x in
+                      (("velocity_limit", velocity_limit), ("effort_limit", effort_limit)))
+        for arg, x in (("velocity_limit", vlim), ("effort_limit", tlim)):
+            if x is not None and not x >= 0:
+                raise ValueError(f"{where}: {arg} must be >= 0 (or None), got {x}")
+        if jt == JointType.FREE and self._placement and self._placement[parent][0] >= 0:
+            raise ValueError(f"add_joint {name!r}: a free joint must be the root joint")
+        # every argument is checked: the builder changes from here on
+        if not self._placement:
+            self.add_root(parent)
         anc, Ra, pa = self._placement[parent]
         R_tot, p_tot = Ra @ R, pa + Ra @ p
-        I_c = torch.zeros(3, 3, dtype=torch.float64) if inertia is None else \
-            self._t(inertia, (3, 3))
-        M = inertia_matrix(torch.tensor(float(mass), dtype=torch.float64), self._t(com, (3,)),
-                           I_c)
-        if float(mass) < 0:
-            raise ValueError(f"link {child!r}: negative mass {mass}")
         if type == "fixed":
             self._placement[child] = (anc, R_tot, p_tot)
             self._frames[child] = Frame(child, anc, R_tot, p_tot)
@@ -687,17 +838,6 @@ class ModelBuilder:
                 Ainv = torch.linalg.inv(A_matrix(R_tot, p_tot))
                 self._M[anc] = self._M[anc] + Ainv.T @ M @ Ainv
             return
-        jt = _TYPE_NAMES[type]
-        if jt == JointType.FREE and anc >= 0:
-            raise ValueError(f"add_joint {name!r}: a free joint must be the root joint")
-        ax = torch.zeros(3, dtype=torch.float64)
-        if jt in (JointType.REVOLUTE, JointType.PRISMATIC):
-            ax = self._t(axis, (3,))
-            n = torch.linalg.norm(ax)
-            if not torch.isfinite(n) or n < 1e-12:
-                raise ValueError(f"add_joint {name!r}: axis must be a non-zero finite vector, "
-                                 f"got {ax.tolist()}")
-            ax = ax / n
         idx = len(self._names)
         self._names.append(name)
         self._links.append(child)
@@ -710,23 +850,27 @@ class ModelBuilder:
         self._M.append(M)
         nv = NV_OF[jt]
         bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC)
-        self._lower += [lower if (bounded and lower is not None) else -math.inf] * nv
-        self._upper += [upper if (bounded and upper is not None) else math.inf] * nv
-        self._vlim += [velocity_limit if velocity_limit else math.inf] * nv
-        self._tlim += [effort_limit if effort_limit else math.inf] * nv
+        self._lower += [lo if (bounded and lo is not None) else -math.inf] * nv
+        self._upper += [hi if (bounded and hi is not None) else math.inf] * nv
+        self._vlim += [vlim if vlim else math.inf] * nv
+        self._tlim += [tlim if tlim else math.inf] * nv
         eye = torch.eye(3, dtype=torch.float64)
         self._placement[child] = (idx, eye, torch.zeros(3, dtype=torch.float64))
         self._frames[child] = Frame(child, idx, eye, torch.zeros(3, dtype=torch.float64))
 
     def add_frame(self, name: str, link: str, p=(0, 0, 0), R=None) -> None:
         """Add a named frame on ``link`` (or on a merged fixed link) at ``(R, p)``."""
+        _check_str("add_frame", "name", name)
+        _check_str(f"add_frame {name!r}", "link", link)
         if link not in self._placement:
             raise KeyError(f"add_frame {name!r}: link {link!r} does not exist")
         if name in self._frames:
             raise ValueError(f"add_frame: frame name {name!r} is used twice")
+        where = f"add_frame {name!r}"
+        R = torch.eye(3, dtype=torch.float64) if R is None else _rotation(where, "R", R)
+        p = _array(where, "p", p, (3,))
         anc, Ra, pa = self._placement[link]
-        R = torch.eye(3, dtype=torch.float64) if R is None else self._t(R, (3, 3))
-        self._frames[name] = Frame(name, anc, Ra @ R, pa + Ra @ self._t(p, (3,)))
+        self._frames[name] = Frame(name, anc, Ra @ R, pa + Ra @ p)
 
     def build(self) -> Model:
         """The :class:`Model` (float64)."""

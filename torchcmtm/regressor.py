@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._checks import as_state
+from ._checks import as_state, check_floating, check_model
 from .dynamics import GRAVITY
 from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
 from .model import Model
@@ -48,8 +48,24 @@ def link_regressor(v: Tensor, vd: Tensor) -> Tensor:
     """``Phi(v, vd)`` (*, 6, 10) with ``M vd - [v .]^T M v = Phi pi`` (eq. 13).
 
     v, vd (*, 6): local twist and its derivative (include the base acceleration ``[-g; 0]``
-    in vd for gravity); pi in the order of the module doc, about the frame origin.
+    in vd for gravity); pi in the order of the module doc, about the frame origin.  The
+    batch shapes broadcast; one dtype and device.
     """
+    check_floating("v", v, "(*, 6)", 6)
+    check_floating("vd", vd, "(*, 6)", 6)
+    if vd.dtype != v.dtype or vd.device != v.device:
+        raise TypeError(f"v and vd must have one dtype and device, got {v.dtype} on "
+                        f"{v.device} and {vd.dtype} on {vd.device}")
+    try:
+        torch.broadcast_shapes(v.shape[:-1], vd.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"v and vd have batch shapes that do not broadcast: v "
+                         f"{tuple(v.shape[:-1])}, vd {tuple(vd.shape[:-1])}") from None
+    return _link_regressor(v, vd)
+
+
+def _link_regressor(v: Tensor, vd: Tensor) -> Tensor:
+    """:func:`link_regressor` without the argument checks."""
     u, w, a, wd = v[..., :3], v[..., 3:], vd[..., :3], vd[..., 3:]
     W = skew(w)
     beta = a + (W @ u[..., None])[..., 0]
@@ -67,6 +83,7 @@ def inertial_parameters(model: Model) -> Tensor:
     Per link ``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` with the inertia tensor about
     the link origin ``I = I_c + m [c x]^T [c x]`` (Pinocchio's ``toDynamicParameters``).
     """
+    check_model(model)
     m, c = model.mass, model.com
     C = skew(c)
     I = model.inertia + m[..., None, None] * (C.mT @ C)
@@ -80,10 +97,10 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
     The inverse of :func:`inertial_parameters` (``model.replace(mass=..., com=...,
     inertia=...)`` takes the result).  Links with ``m <= 0`` get ``com = 0`` and
-    ``inertia = I`` (about the origin).  Physical consistency is not checked.
+    ``inertia = I`` (about the origin).  Physical consistency is not checked.  ``pi`` is a
+    floating-point tensor (the outputs have its dtype).
     """
-    if pi.shape[-1] % 10:
-        raise ValueError(f"pi must have shape (*, 10 L), got {tuple(pi.shape)}")
+    check_floating("pi", pi, "(*, 10 L) with L >= 1")
     p = pi.unflatten(-1, (-1, 10))
     m, h, s = p[..., 0], p[..., 1:4], p[..., 4:]
     I = torch.stack((s[..., 0], s[..., 1], s[..., 3], s[..., 1], s[..., 2], s[..., 4],
@@ -97,12 +114,12 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 def _world_link_regressors(model: Model, kin: Kinematics) -> Tensor:
     """``A_k^{-T} Phi(v_k, vd_k)`` of every link, (*B, L, 6, 10), world frame."""
-    return apply_A_invT(kin.R, kin.p, link_regressor(kin.v, kin.vd))
+    return apply_A_invT(kin.R, kin.p, _link_regressor(kin.v, kin.vd))
 
 
 def _kinematics(model: Model, q, qd, qdd, gravity) -> Kinematics:
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    return kinematics(model, q, qd, qdd, base_acceleration(model, gravity))
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    return kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
 
 
 def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,

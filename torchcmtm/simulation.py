@@ -30,13 +30,16 @@ the joint group, :func:`integrate` being the group update ``q (+) v``.
 
 from __future__ import annotations
 
+import math
+import numbers
+import operator
 from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from ._checks import _tensor, as_state
+from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
@@ -97,11 +100,19 @@ def _check_coords(coords: str) -> None:
         raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
 
 
+def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
+    """``tau (*B, nv)`` checked as :func:`~torchcmtm._checks._tensor`, and its batch shape
+    against the state's ``batch`` (shapes only)."""
+    tau = _tensor(name, tau, model, model.nv)
+    check_broadcast(name, tau.shape[:-1], batch)
+    return tau
+
+
 def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
                  f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
-    q, qd, _, _ = as_state(model, q, qd)
-    tau = _tensor("tau", tau, model, model.nv)
+    q, qd, _, batch = as_state(model, q, qd)
+    tau = _as_tau(model, tau, batch)
     dyn = inverse_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
     # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
     chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
@@ -289,8 +300,8 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
         (*B, nv), with the same gradients w.r.t. every tensor input for either backward.
     """
     _check_coords(coords)
-    q, qd, _, _ = as_state(model, q, qd)
-    tau = _tensor("tau", tau, model, model.nv)
+    q, qd, _, batch = as_state(model, q, qd)
+    tau = _as_tau(model, tau, batch)
     gravity = _gravity_tensor(model, gravity)
     if not analytical_grad:
         return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
@@ -344,7 +355,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
 
     q: (*B, nq), v: (*B, nv) -> (*B, nq).
     """
-    q, v, _, batch = as_state(model, q, v)
+    q, v, _, batch = as_state(model, q, v, names=("q", "v", "qdd"))
     q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
     out = q + v
     for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
@@ -359,6 +370,43 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
             new = torch.cat((pos, rot), dim=-1)
         out = _with_columns(out, dofs.flatten(), new.flatten(-2))
     return out
+
+
+def _check_dt(model: Model, dt):
+    """``dt`` of :func:`rollout`: a positive finite real number (as a float), or a 0-d
+    floating-point tensor on the model's device or the CPU (values read under check_finite
+    only)."""
+    if isinstance(dt, Tensor):
+        if dt.ndim != 0 or not dt.is_floating_point():
+            raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
+                            f"a tensor of shape {tuple(dt.shape)} and dtype {dt.dtype}")
+        if dt.device != model.device and dt.device.type != "cpu":
+            raise TypeError(f"dt is on {dt.device}, but the model is on {model.device}")
+        if _CHECK_FINITE[0] and not bool(torch.isfinite(dt) & (dt > 0)):
+            raise ValueError(f"dt must be positive and finite, got {float(dt)} (check_finite "
+                             "is enabled)")
+        return dt
+    if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
+        raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
+                        f"{dt!r}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number, got {dt!r}")
+    return float(dt)
+
+
+def _check_steps(n_steps) -> int:
+    """``n_steps`` of :func:`rollout`: an int >= 0 (Python, NumPy or 0-d integer tensor)."""
+    if isinstance(n_steps, Tensor):
+        ok = n_steps.ndim == 0 and not (n_steps.is_floating_point() or n_steps.is_complex()
+                                        or n_steps.dtype == torch.bool)
+    else:
+        ok = not isinstance(n_steps, bool) and hasattr(n_steps, "__index__")
+    if not ok:
+        raise TypeError(f"n_steps must be an int, got {n_steps!r}")
+    n = operator.index(n_steps) if not isinstance(n_steps, Tensor) else int(n_steps)
+    if n < 0:
+        raise ValueError(f"n_steps must be >= 0, got {n}")
+    return n
 
 
 class Rollout(NamedTuple):
@@ -387,27 +435,40 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         q0: (*B, nq), qd0: (*B, nv) initial state (qd in v layout).
         tau: (*B, T, nv) torques of each step (T steps), or a callable
             ``tau(k, q_k, qd_k) -> (*B, nv)`` (a controller), which needs ``n_steps``.
-        dt: time step.  gravity, f_ext: as :func:`forward_dynamics` (f_ext constant).
+        dt: time step, a positive finite number, or a 0-d floating-point tensor (e.g. one
+            that requires grad; its value is checked only inside ``check_finite()``: reading
+            it would synchronise).
+        n_steps: number of steps (an int >= 0); must equal T if given with a tensor ``tau``.
+        gravity, f_ext: as :func:`forward_dynamics` (f_ext constant).
 
     Returns:
         :class:`Rollout` with the T+1 states and the T accelerations.
     """
+    q, qd, _, batch = as_state(model, q0, qd0, names=("q0", "qd0", "qdd"))
+    dt = _check_dt(model, dt)
     if callable(tau):
         if n_steps is None:
             raise ValueError("rollout: n_steps is required when tau is a callable")
-        steps, torque = int(n_steps), tau
+        steps = _check_steps(n_steps)
+
+        def torque(k, q, qd):
+            return _as_tau(model, tau(k, q, qd), torch.broadcast_shapes(
+                batch, q.shape[:-1], qd.shape[:-1]), "tau(k, q, qd)")
     else:
-        if not isinstance(tau, Tensor) or tau.ndim < 2 or tau.shape[-1] != model.nv:
-            shape = tuple(tau.shape) if isinstance(tau, Tensor) else type(tau).__name__
+        if not isinstance(tau, Tensor):
+            raise TypeError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a callable "
+                            f"tau(k, q, qd), got {type(tau).__name__}")
+        if tau.ndim < 2 or tau.shape[-1] != model.nv:
             raise ValueError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a "
-                             f"callable, got {shape}")
+                             f"callable, got {tuple(tau.shape)}")
+        tau = _tensor("tau", tau, model, model.nv)                  # dtype, device
+        check_broadcast("tau", tau.shape[:-2], batch)
         steps = tau.shape[-2]
-        if n_steps is not None and int(n_steps) != steps:
+        if n_steps is not None and _check_steps(n_steps) != steps:
             raise ValueError(f"n_steps = {n_steps} but tau has {steps} steps")
 
         def torque(k, q, qd):
             return tau[..., k, :]
-    q, qd, _, _ = as_state(model, q0, qd0)
     qs, qds, qdds = [q], [qd], []
     for k in range(steps):
         qdd = forward_dynamics_ad(model, q, qd, torque(k, q, qd), gravity, f_ext,

@@ -119,6 +119,9 @@ def read_urdf(
 
 def _read_bytes(source: str | os.PathLike) -> bytes:
     """Return the document bytes of an XML string or of the file at a path."""
+    if not isinstance(source, (str, bytes, os.PathLike)):
+        raise TypeError("source must be a URDF file path (str or os.PathLike) or a URDF XML "
+                        f"string, got {type(source).__name__}")
     if isinstance(source, str) and source.lstrip().startswith("<"):
         return source.encode("utf-8")
     with open(os.fspath(source), "rb") as f:
@@ -202,19 +205,26 @@ def _link(link: Any, check_inertia: bool, bad_inertia: list[str]) -> URDFLink:
 
 def _check_inertia(where: str, inertia: tuple[float, ...]) -> None:
     """Require a positive semi-definite inertia whose principal moments obey the triangle law."""
+    problem = _inertia_problem(inertia)
+    if problem is not None:
+        raise URDFError(f"{where}: {problem}")
+
+
+def _inertia_problem(inertia: tuple[float, ...]) -> str | None:
+    """Why the inertia ``(ixx, ixy, ixz, iyy, iyz, izz)`` about the COM is physically
+    inconsistent (not positive semi-definite, or principal moments that violate the triangle
+    inequality), None if it is not.  The rule of :func:`read_urdf` and
+    :class:`~torchcmtm.ModelBuilder`."""
     ixx, ixy, ixz, iyy, iyz, izz = inertia
     moments = np.linalg.eigvalsh(np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]]))
     scale = float(np.abs(moments).max())
     if moments[0] < -1e-12 * scale:
-        raise URDFError(
-            f"{where}: inertia matrix must be positive semi-definite, "
-            f"found principal moments {moments.tolist()}"
-        )
+        return ("inertia matrix must be positive semi-definite, "
+                f"found principal moments {moments.tolist()}")
     if moments[2] > moments[0] + moments[1] + 1e-9 * scale:
-        raise URDFError(
-            f"{where}: principal moments of inertia {moments.tolist()} violate the triangle "
-            "inequality (each must be <= the sum of the other two)"
-        )
+        return (f"principal moments of inertia {moments.tolist()} violate the triangle "
+                "inequality (each must be <= the sum of the other two)")
+    return None
 
 
 def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
