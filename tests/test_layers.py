@@ -421,9 +421,12 @@ def test_to_cuda_matches_cpu():
                                   lambda m: InverseDynamics(m),
                                   lambda m: InverseDynamics(m, coords="q", return_wrenches=True),
                                   lambda m: TorqueJacobian(m),
-                                  lambda m: ForwardKinematics(m)],
+                                  lambda m: ForwardKinematics(m),
+                                  lambda m: tc.ForwardDynamics(m),
+                                  lambda m: tc.ForwardDynamics(m, coords="q")],
                          ids=["inverse_dynamics_autograd", "inverse_dynamics_analytical",
-                              "inverse_dynamics_q_wrenches", "torque_jacobian", "kinematics"])
+                              "inverse_dynamics_q_wrenches", "torque_jacobian", "kinematics",
+                              "forward_dynamics", "forward_dynamics_q"])
 @pytest.mark.parametrize("requires_grad", [False, True], ids=["values", "grad"])
 def test_layers_compile_to_one_graph(make, requires_grad):
     """The layers rebuild their Model from the module's tensors in every forward; that build

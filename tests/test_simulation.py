@@ -316,6 +316,13 @@ def test_layer_under_torch_func():
     want = torch.func.vmap(torch.func.grad(loss(False), argnums=(0, 1, 2)))(q, qd, tau)
     for a, b in zip(got, want):
         close(a, b, 1e-12)
+    # forward mode: inside jacfwd nothing requires grad, so the plain forward runs
+    Jf = jacfwd(lambda a, b: forward_dynamics_ad(model, a, qd[0], b), argnums=(0, 1))(q[0],
+                                                                                    tau[0])
+    for a, b in zip(Jf, J):
+        close(a, b, 1e-12)
+    with pytest.raises(NotImplementedError):                  # forward over reverse
+        torch.func.hessian(lambda a: forward_dynamics_ad(model, a, qd[0], tau[0]).sum())(q[0])
 
 
 def test_module_with_learnable_inertia():

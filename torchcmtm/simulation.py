@@ -44,6 +44,7 @@ from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
     _jet_inverse,
+    _needs_grad,
     _theta_columns_to_q,
     _with_columns,
     coordinate_jet,
@@ -293,8 +294,10 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
         qd: (*B, nv): ``psi`` (coords "tangent") or ``qdot`` (coords "q"); zeros if None.
         coords: ``"tangent"``: returns ``psidot``; ``"q"``: returns ``qddot``, the second
             time derivative of q.
-        analytical_grad: backward by :class:`ForwardDynamicsFunction`; False: plain
-            autograd through the recursion and the Cholesky solve (and forward mode).
+        analytical_grad: backward by :class:`ForwardDynamicsFunction` (applied only where
+            a reverse-mode backward may follow; otherwise the plain forward runs, which
+            forward-mode AD differentiates); False: plain autograd through the recursion
+            and the Cholesky solve (also forward over reverse).
 
     Returns:
         (*B, nv), with the same gradients w.r.t. every tensor input for either backward.
@@ -303,7 +306,10 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
     gravity = _gravity_tensor(model, gravity)
-    if not analytical_grad:
+    # the Function only where a reverse-mode backward may follow, as inverse_dynamics_ad:
+    # otherwise the plain forward (the Function's values), which torch.compile traces as one
+    # graph and forward mode (jacfwd, jvp) differentiates
+    if not analytical_grad or not _needs_grad(model, q, qd, tau, gravity, f_ext):
         return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
     _check_axis_constant(model)
     return ForwardDynamicsFunction.apply(model, coords, q, qd, tau, gravity, f_ext,
@@ -320,7 +326,8 @@ class ForwardDynamics(nn.Module):
         coords, analytical_grad: as :func:`forward_dynamics_ad`.
 
     Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``)
-    uses the analytical derivatives; forward mode needs ``analytical_grad=False``.
+    uses the analytical derivatives; forward over reverse (``hessian``) needs
+    ``analytical_grad=False``.
     """
 
     def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
