@@ -321,6 +321,30 @@ def test_model_argument_must_be_a_model():
             tc.layers.ModelModule(model, learnable=bad)
 
 
+def test_option_flags_must_be_bools():
+    """A truthy string such as "false" must not switch an option on."""
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, seed=10)
+    for call, name in [
+        (lambda: tc.layers.InverseDynamics(model, analytical_grad="false"), "analytical_grad"),
+        (lambda: tc.layers.InverseDynamics(model, return_wrenches=1), "return_wrenches"),
+        (lambda: tc.inverse_dynamics_ad(model, q, qd, qdd, analytical_grad="no"),
+         "analytical_grad"),
+        (lambda: tc.inverse_dynamics_ad(model, q, qd, qdd, return_wrenches="yes"),
+         "return_wrenches"),
+        (lambda: tc.ForwardDynamics(model, analytical_grad=None), "analytical_grad"),
+        (lambda: tc.forward_dynamics_ad(model, q, qd, qdd, analytical_grad=0), "analytical_grad"),
+        (lambda: tc.rollout(model, q, qd, qdd[None], 0.01, analytical_grad="true"),
+         "analytical_grad"),
+    ]:
+        with pytest.raises(TypeError, match=f"{name} must be a bool, got"):
+            call()
+    from torchcmtm.urdf import read_urdf
+
+    with pytest.raises(TypeError, match="check_inertia must be a bool"):
+        read_urdf("<robot name='r'><link name='a'/></robot>", check_inertia="no")
+
+
 def test_coordinate_jet_checks_its_state():
     model = mixed_tree()                               # free root and a spherical joint
     q, qd, qdd = random_state(model, seed=7, batch=(3,))

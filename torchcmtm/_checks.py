@@ -58,6 +58,14 @@ def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "q
     return q, qd, qdd, batch
 
 
+def check_flag(name: str, x) -> bool:
+    """``x`` if it is a bool, else TypeError naming ``name`` (a truthy string such as
+    ``"false"`` must not switch an option on)."""
+    if not isinstance(x, bool):
+        raise TypeError(f"{name} must be a bool, got {x!r}")
+    return x
+
+
 def check_model(model) -> None:
     """TypeError unless ``model`` is a :class:`~torchcmtm.Model` (a layer's
     :class:`~torchcmtm.layers.ModelModule` gives one by ``module.model()``)."""

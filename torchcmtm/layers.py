@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ._checks import as_state, as_vector, check_model, index_list
+from ._checks import as_state, as_vector, check_flag, check_model, index_list
 from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
     COORDS,
@@ -346,6 +346,8 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
         gradients w.r.t. every tensor input (q, qd, qdd, gravity, f_ext, model parameters).
     """
     _check_coords(coords)
+    check_flag("return_wrenches", return_wrenches)
+    check_flag("analytical_grad", analytical_grad)
     q, qd, qdd = _broadcast_state(model, q, qd, qdd)
     gravity = _gravity_tensor(model, gravity)
     # the Function only where a reverse-mode backward may follow (inside torch.func.grad, vjp
@@ -392,7 +394,8 @@ class InverseDynamics(nn.Module):
         super().__init__()
         self.robot = _robot(model)
         self.coords = _check_coords(coords)
-        self.analytical_grad, self.return_wrenches = analytical_grad, return_wrenches
+        self.analytical_grad = check_flag("analytical_grad", analytical_grad)
+        self.return_wrenches = check_flag("return_wrenches", return_wrenches)
         self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,

@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from ._cache import SharedCache
-from ._checks import as_index, check_floating
+from ._checks import as_index, check_flag, check_floating
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -641,8 +641,7 @@ def _check_str(where: str, arg: str, x) -> None:
 
 
 def _check_bool(where: str, arg: str, x) -> None:
-    if not isinstance(x, bool):
-        raise TypeError(f"{where}: {arg} must be a bool, got {x!r}")
+    check_flag(f"{where}: {arg}", x)
 
 
 def _real(where: str, arg: str, x, none: bool = False) -> float | None:

@@ -39,7 +39,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast
+from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
@@ -306,6 +306,7 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
     gravity = _gravity_tensor(model, gravity)
+    check_flag("analytical_grad", analytical_grad)
     # the Function only where a reverse-mode backward may follow, as inverse_dynamics_ad:
     # otherwise the plain forward (the Function's values), which torch.compile traces as one
     # graph and forward mode (jacfwd, jvp) differentiates
@@ -335,7 +336,7 @@ class ForwardDynamics(nn.Module):
         super().__init__()
         _check_coords(coords)
         self.robot = _robot(model)
-        self.coords, self.analytical_grad = coords, analytical_grad
+        self.coords, self.analytical_grad = coords, check_flag("analytical_grad", analytical_grad)
         self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
@@ -453,6 +454,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
     """
     q, qd, _, batch = as_state(model, q0, qd0, names=("q0", "qd0", "qdd"))
     dt = _check_dt(model, dt)
+    check_flag("analytical_grad", analytical_grad)
     if callable(tau):
         if n_steps is None:
             raise ValueError("rollout: n_steps is required when tau is a callable")

@@ -20,6 +20,8 @@ from lxml import etree
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
 
+from ._checks import check_flag
+
 __all__ = ["URDFError", "URDFJoint", "URDFLink", "URDFTree", "read_urdf", "SUPPORTED_JOINT_TYPES"]
 
 SUPPORTED_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
@@ -95,6 +97,7 @@ def read_urdf(
     """
     if mimic not in ("independent", "error"):
         raise ValueError(f"mimic must be 'independent' or 'error', got {mimic!r}")
+    check_flag("check_inertia", check_inertia)
     robot = _build_robot(_parse_xml(_read_bytes(source)))
     bad_inertia: list[str] = []
     links = [_link(link, check_inertia, bad_inertia) for link in robot.links]
