@@ -194,7 +194,7 @@ def test_inputs_not_mutated():
         (
             lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3), -1.0),
             ValueError,
-            "weight must be >= 0",
+            "weight must be finite and >= 0",
         ),
         (
             lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3), _t([1.0, 2.0])),
@@ -224,7 +224,7 @@ def test_inputs_not_mutated():
         (
             lambda: min_distance_penalty(torch.zeros(4, 3, dtype=F64), [[0, 1]], -0.1),
             ValueError,
-            "d_min must be >= 0",
+            "d_min must be finite and >= 0",
         ),
     ],
 )
@@ -237,3 +237,31 @@ def test_empty_pairs():
     points = torch.randn(4, 3, generator=_gen(6), dtype=F64)
     assert distances(points, []).shape == (0,)
     assert min_distance_penalty(points, [], 1.0).item() == 0.0
+
+
+def test_nan_points_and_bounds_are_not_read_as_valid():
+    """NaN points gave distance 0 (a finite penalty); NaN bounds and weights passed the
+    ``lower <= upper`` and ``>= 0`` checks; a pair (a, a) is a constant zero distance."""
+    import torchcmtm as tc
+
+    points = _t([[0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0], [1.0, 0.0, 0.0]])
+    d = distances(points, [[0, 1], [0, 2]])
+    assert math.isnan(d[0].item()) and d[1].item() == 1.0
+    assert math.isnan(min_distance_penalty(points, [[0, 1]], 0.5).item())
+    with tc.check_finite(), pytest.raises(ValueError, match="points contains NaN"):
+        distances(points, [[0, 2]])
+    with pytest.raises(ValueError, match="pairs must join two different points"):
+        distances(points, [[1, 1]])
+    x = _t([0.0, 1.0])
+    for kw, match in [(dict(lower=float("nan"), upper=1.0), "lower must be a number"),
+                      (dict(lower=0.0, upper=_t([float("nan"), 1.0])), "upper must not contain"),
+                      (dict(lower=0.0, weight=float("nan")), "weight must be a number"),
+                      (dict(lower=0.0, weight=float("inf")), "weight must be finite")]:
+        with pytest.raises(ValueError, match=match):
+            limit_penalty(x, **kw)
+    with pytest.raises(ValueError, match="d_min must be a number"):
+        min_distance_penalty(points[[0, 2]], [[0, 1]], float("nan"))
+    # coincident points keep a zero value and a finite (zero) gradient
+    p = _t([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]).requires_grad_(True)
+    (g,) = torch.autograd.grad(distances(p, [[0, 1]]).sum(), p)
+    assert torch.equal(g, torch.zeros_like(g))

@@ -490,3 +490,14 @@ def test_so3_right_jacobian_inverse_closed_form(angle):
     Jr = so3_right_jacobian(q)
     assert torch.allclose(so3_right_jacobian_inv(q), torch.linalg.inv(Jr), atol=1e-13,
                           rtol=1e-13)
+
+
+def test_integer_rotation_vectors_are_refused():
+    """The series constants took the input's dtype: integer rotation vectors truncated them
+    and gave a wrong, non-orthogonal matrix."""
+    from torchcmtm.spatial import so3_exp, so3_right_jacobian
+
+    for fn in (so3_exp, so3_right_jacobian):
+        with pytest.raises(TypeError, match="expected a floating-point tensor, got dtype "
+                                            "torch.int64"):
+            fn(torch.tensor([0, 0, 1]))

@@ -443,3 +443,58 @@ def test_knot_layout():
     assert torch.equal(b.argmax(1), torch.arange(p, n - p))
     inside = bspline_basis(torch.tensor([0.25 * h], dtype=F64), n, p, 0.0, h)[0]
     assert torch.equal(inside > 0, torch.arange(n) <= p)
+
+
+def test_constraint_and_layout_values_are_checked():
+    """None, strings, bools and non-finite values used to become NaN or 1.0 silently."""
+    for value, error in [(None, TypeError), ("1.5", TypeError), (True, TypeError),
+                         (float("nan"), ValueError), (float("inf"), ValueError)]:
+        with pytest.raises(error, match=r"constraints\[0\] value must be"):
+            BSplineTrajectory(10, 2, constraints=[(0.0, 0, value)])
+    for t_c in (None, "a", True):
+        with pytest.raises(TypeError, match=r"constraints\[0\] time must be a real number"):
+            BSplineTrajectory(10, 2, constraints=[(t_c, 0, 0.0)])
+    # a derivative above the degree is identically zero: 0 is accepted, anything else not
+    BSplineTrajectory(10, 1, degree=1, constraints=[(0.0, 2, 0.0)])
+    with pytest.raises(ValueError, match="derivative_order 2 exceeds the degree 1"):
+        BSplineTrajectory(10, 1, degree=1, constraints=[(0.0, 2, 1.0)])
+    for kw, error, match in [
+        (dict(spacing="0.1"), TypeError, "spacing must be a real number"),
+        (dict(spacing=True), TypeError, "spacing must be a real number"),
+        (dict(t0=None), TypeError, "t0 must be a real number"),
+        (dict(t0=1e308, spacing=1e308), ValueError, "overflows"),
+        (dict(batch_shape=3), TypeError, "batch_shape must be a sequence"),
+        (dict(constraints=None), TypeError, "constraints must be a sequence"),
+    ]:
+        with pytest.raises(error, match=match):
+            BSplineTrajectory(10, 2, **kw)
+
+
+def test_fit_refuses_non_finite_and_empty_samples():
+    traj = BSplineTrajectory(10, 2)
+    t = torch.linspace(0.0, 0.6, 5, dtype=torch.float64)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="fit: q must be finite"):
+            traj.fit(t, torch.full((5, 2), bad, dtype=torch.float64))
+    with pytest.raises(ValueError, match="at least one sample"):
+        traj.fit(torch.zeros(0, dtype=torch.float64), torch.zeros(0, 2, dtype=torch.float64))
+    assert torch.isfinite(traj.z).all()
+
+
+def test_basis_cache_follows_requires_grad_and_inference_mode():
+    """A cached basis once hid the gradient of t after t.requires_grad_(), and one cached
+    under inference mode could not be saved for backward."""
+    traj = BSplineTrajectory(10, 2, init=torch.randn(10, 2, dtype=torch.float64))
+    t = torch.linspace(0.1, 0.5, 4, dtype=torch.float64)
+    traj(t)                                                  # cached (no grad)
+    t.requires_grad_(True)
+    q, _, _ = traj(t)
+    (g,) = torch.autograd.grad(q.sum(), t)
+    _, qd, _ = traj(t.detach())
+    assert torch.allclose(g, qd.sum(-1), rtol=0, atol=1e-12)  # dq/dt = qd
+    s = torch.linspace(0.1, 0.5, 4, dtype=torch.float64)
+    with torch.inference_mode():
+        traj(s)
+    q, _, _ = traj(s)
+    q.sum().backward()                                       # raised before
+    assert traj.z.grad is not None

@@ -13,11 +13,14 @@ an int64 tensor on the points' device to avoid a host-to-device copy per call.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Union
 
 import torch
 from torch import Tensor
+
+from ._checks import check_values
 
 __all__ = [
     "waypoint_penalty",
@@ -55,9 +58,13 @@ def _as_operand(
     if isinstance(value, bool) or not isinstance(value, (Tensor, int, float)):
         raise TypeError(f"{name} must be a float or a tensor, got {type(value).__name__}")
     if not isinstance(value, Tensor):
+        if math.isnan(value):
+            raise ValueError(f"{name} must be a number, got nan")
         return float(value)
     if not (value.is_floating_point() or value.dtype in (torch.int32, torch.int64)):
         raise TypeError(f"{name} must be a real tensor, got dtype {value.dtype}")
+    if value.device.type == "cpu" and value.is_floating_point() and bool(value.isnan().any()):
+        raise ValueError(f"{name} must not contain NaN")
     try:
         ok = torch.broadcast_shapes(value.shape, shape) == shape
     except RuntimeError:
@@ -70,12 +77,13 @@ def _as_operand(
 
 
 def _check_nonnegative(name: str, value: Tensor | float) -> None:
-    """Value check for Python numbers and CPU tensors (no host sync on accelerators)."""
+    """Finite and ``>= 0``: checked for Python numbers and CPU tensors (no host sync on
+    accelerators)."""
     if isinstance(value, Tensor):
-        if value.device.type == "cpu" and bool((value < 0).any()):
-            raise ValueError(f"{name} must be >= 0")
-    elif value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value}")
+        if value.device.type == "cpu" and not bool((value.isfinite() & (value >= 0)).all()):
+            raise ValueError(f"{name} must be finite and >= 0")
+    elif not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {value}")
 
 
 def _check_reduction(reduction: str) -> None:
@@ -190,6 +198,8 @@ def _as_pairs(pairs: Pairs, n_points: int, device: torch.device) -> Tensor:
             f"pairs entries must lie in [0, P) = [0, {n_points}), got values in "
             f"[{int(idx.min())}, {int(idx.max())}]"
         )
+    if idx.device.type == "cpu" and bool((idx[:, 0] == idx[:, 1]).any()):
+        raise ValueError("pairs must join two different points, got a pair (a, a)")
     return idx.to(device=device, dtype=torch.int64)
 
 
@@ -206,11 +216,14 @@ def distances(points: Tensor, pairs: Pairs) -> Tensor:
         coincide (safe norm by the ``where`` trick; the value stays exact).
     """
     points = _check_floating("points", points, 2)
+    check_values("points", points)
     idx = _as_pairs(pairs, points.shape[-2], points.device)
     diff = points.index_select(-2, idx[:, 0]) - points.index_select(-2, idx[:, 1])
     sq = diff.square().sum(dim=-1)
     positive = sq > 0
-    return torch.where(positive, torch.where(positive, sq, torch.ones_like(sq)).sqrt(), 0.0)
+    # where sq is 0 (coincident points) the value is sq itself, 0 with gradient 2 diff = 0;
+    # a NaN sq stays NaN
+    return torch.where(positive, torch.where(positive, sq, torch.ones_like(sq)).sqrt(), sq)
 
 
 def min_distance_penalty(

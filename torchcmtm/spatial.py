@@ -8,6 +8,10 @@ Conventions (shared by the whole library):
   frame; the 6x6 matrix of eq. 6 is only built where a caller needs it (:func:`A_matrix`);
 * every function broadcasts over leading batch dimensions ``*``.
 
+These are the unchecked primitives of the library's hot paths: they assume real
+floating-point tensors of the stated shapes (the public functions of the other modules
+check their inputs before calling them); only the dtype of the SO(3) series input is checked.
+
 Notation table (code name -> symbol -> equation):
 
 ==================  =====================  ========
@@ -76,6 +80,9 @@ def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
     ``like``, cached (:class:`~torchcmtm._cache.SharedCache`: under ``torch.compile`` a
     constant of the graph, so that tracing does not break here)."""
     table = _STRUCTURE if table is None else table
+    if not like.is_floating_point():
+        raise TypeError(f"expected a floating-point tensor, got dtype {like.dtype} (integer "
+                        "input would truncate the constants)")
     return _CONSTANTS.get((id(table), name, like.dtype, like.device),
                           lambda: table[name].to(dtype=like.dtype, device=like.device))
 

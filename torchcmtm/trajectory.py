@@ -17,6 +17,7 @@ degree 4 spaced 0.1 s apart -- therefore spans exactly ``[0, 2]`` s.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from fractions import Fraction
 from functools import cache
@@ -41,15 +42,31 @@ def _check_int(name: str, value: object, minimum: int) -> int:
     return int(value)
 
 
+def _check_real(name: str, value: object) -> float:
+    """``value`` as a float: a Python or NumPy real number or a 0-d real tensor (not a bool
+    or a string)."""
+    ok = (isinstance(value, Tensor) and value.ndim == 0 and not value.is_complex()
+          and value.dtype != torch.bool) or (
+        isinstance(value, (numbers.Real, np.floating, np.integer))
+        and not isinstance(value, (bool, np.bool_)))
+    if not ok:
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    return float(value)
+
+
 def _check_layout(n_basis: int, degree: int, t0: float, spacing: float) -> None:
     degree = _check_int("degree", degree, 1)
     n_basis = _check_int("n_basis", n_basis, 1)
     if n_basis <= degree:
         raise ValueError(f"n_basis must be > degree (= {degree}), got n_basis={n_basis}")
-    if not math.isfinite(float(t0)):
+    t0, spacing = _check_real("t0", t0), _check_real("spacing", spacing)
+    if not math.isfinite(t0):
         raise ValueError(f"t0 must be finite, got {t0}")
-    if not (math.isfinite(float(spacing)) and float(spacing) > 0.0):
+    if not (math.isfinite(spacing) and spacing > 0.0):
         raise ValueError(f"spacing must be a finite float > 0, got {spacing}")
+    if not math.isfinite(t0 + (n_basis - degree) * spacing):
+        raise ValueError(f"the interval end t0 + (n_basis - degree) * spacing overflows "
+                         f"(t0={t0}, spacing={spacing})")
 
 
 def bspline_support(
@@ -225,6 +242,9 @@ class BSplineTrajectory(nn.Module):
         dim = _check_int("dim", dim, 1)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype}")
+        for arg, x in (("batch_shape", batch_shape), ("constraints", constraints)):
+            if not isinstance(x, Sequence) or isinstance(x, str):
+                raise TypeError(f"{arg} must be a sequence, got {x!r}")
         batch_shape = tuple(
             _check_int(f"batch_shape[{k}]", b, 0) for k, b in enumerate(batch_shape)
         )
@@ -278,7 +298,10 @@ class BSplineTrajectory(nn.Module):
                 raise ValueError(f"{name} must be a (t_c, derivative_order, value) triple")
             t_c, order, value = item
             order = _check_int(f"{name} derivative_order", order, 0)
-            t_c = float(t_c)
+            t_c = _check_real(f"{name} time", t_c)
+            if value is None or isinstance(value, (str, bytes, bool)):
+                raise TypeError(f"{name} value must be a float or an array of floats, "
+                                f"got {value!r}")
             tol = 64.0 * np.finfo(np.float64).eps * max(1.0, abs(self.t_end), abs(self.t0))
             if not (self.t0 - tol <= t_c <= self.t_end + tol):
                 raise ValueError(
@@ -286,6 +309,12 @@ class BSplineTrajectory(nn.Module):
                     f"[{self.t0}, {self.t_end}]"
                 )
             value = _as_float64(f"{name} value", value)
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} value must be finite, got {value.tolist()}")
+            if order > self.degree and bool((value != 0).any()):
+                raise ValueError(f"{name} is inconsistent: derivative_order {order} exceeds the "
+                                 f"degree {self.degree}, so that derivative is identically "
+                                 f"zero, not {value.tolist()}")
             if value.shape not in ((), (1,), (self.dim,)):
                 raise ValueError(
                     f"{name} value must have shape (dim,) = ({self.dim},) or be a float, "
@@ -368,14 +397,17 @@ class BSplineTrajectory(nn.Module):
         t = _as_time_vector(t)
         dtype, device = self.a_p.dtype, self.a_p.device
         key = (t._version, dtype, device)
-        if self._cache is not None and self._cache[0] is t and self._cache[1:4] == key:
+        # t may have been set to require grad since it was cached: then the bases are recomputed
+        cached = self._cache is not None and self._cache[0] is t and self._cache[1:4] == key
+        if cached and not t.requires_grad:
             return self._cache[4]
         tt = t.to(dtype=dtype, device=device)
         b0, b1, b2 = (
             bspline_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r) for r in range(3)
         )
         mats = (b0, b1, b2)
-        if not t.requires_grad:
+        # not stored from inference mode: inference tensors could not be saved for backward
+        if not t.requires_grad and not torch.is_inference_mode_enabled():
             self._cache = (t, *key, mats)
         return mats
 
@@ -406,6 +438,10 @@ class BSplineTrajectory(nn.Module):
         """
         t64 = _as_float64("t", _as_time_vector(t))
         q64 = _as_float64("q", q)
+        if t64.shape[0] == 0:
+            raise ValueError("fit: t must hold at least one sample time")
+        if not bool(torch.isfinite(q64).all()):
+            raise ValueError("fit: q must be finite")
         core = (t64.shape[0], self.dim)
         if tuple(q64.shape) not in (core, self.batch_shape + core):
             raise ValueError(
