@@ -265,3 +265,11 @@ def test_nan_points_and_bounds_are_not_read_as_valid():
     p = _t([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]).requires_grad_(True)
     (g,) = torch.autograd.grad(distances(p, [[0, 1]]).sum(), p)
     assert torch.equal(g, torch.zeros_like(g))
+
+
+def test_nonadjacent_pairs_takes_numpy_integers():
+    import numpy as np
+
+    assert torch.equal(nonadjacent_pairs(np.int64(5), np.int32(2)), nonadjacent_pairs(5, 2))
+    with pytest.raises(TypeError, match="n_points must be an int"):
+        nonadjacent_pairs(np.float64(5.0))

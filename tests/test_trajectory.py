@@ -498,3 +498,15 @@ def test_basis_cache_follows_requires_grad_and_inference_mode():
     q, _, _ = traj(s)
     q.sum().backward()                                       # raised before
     assert traj.z.grad is not None
+
+
+def test_float32_times_at_the_interval_end_on_a_float64_trajectory():
+    """0.6 in float32 is 0.6000000238, beyond the float64 end 0.6 by less than float32's
+    rounding: accepted (as bspline_basis accepts it), and equal to the float64 time's result."""
+    traj = BSplineTrajectory(10, 1, init=torch.randn(10, 1, dtype=torch.float64))
+    t32 = torch.tensor([0.0, 0.3, 0.6], dtype=torch.float32)
+    got = traj(t32)
+    want = traj(t32.double().clamp(traj.t0, traj.t_end))
+    assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, want))
+    with pytest.raises(ValueError, match="supported interval"):
+        traj(torch.tensor([0.61], dtype=torch.float32))

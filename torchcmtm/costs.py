@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 from typing import Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -262,9 +263,12 @@ def nonadjacent_pairs(
     Ordered lexicographically, e.g. ``n_points=5, min_gap=2`` gives
     ``[[0, 2], [0, 3], [0, 4], [1, 3], [1, 4], [2, 4]]``.
     """
+    checked = []
     for name, value, minimum in (("n_points", n_points, 0), ("min_gap", min_gap, 1)):
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
             raise TypeError(f"{name} must be an int >= {minimum}, got {type(value).__name__}")
         if value < minimum:
             raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
-    return torch.triu_indices(n_points, n_points, offset=min_gap, device=device).T.contiguous()
+        checked.append(int(value))
+    n, gap = checked
+    return torch.triu_indices(n, n, offset=gap, device=device).T.contiguous()

@@ -116,6 +116,20 @@ def _as_time_vector(t: ArrayLike) -> Tensor:
     return t
 
 
+def _check_interval(t: Tensor, n_seg: int, t0: float, spacing: float) -> None:
+    """ValueError unless every ``t`` lies in ``[t0, t0 + n_seg * spacing]`` up to a few
+    ulps of ``t``'s own dtype (one host sync on accelerators)."""
+    xd = (t.detach() - float(t0)) / float(spacing)
+    tol = 64.0 * torch.finfo(t.dtype).eps * max(1.0, float(n_seg))
+    if bool(((xd < -tol) | (xd > n_seg + tol) | ~torch.isfinite(xd)).any()):
+        t_end = float(t0) + n_seg * float(spacing)
+        raise ValueError(
+            f"t must lie in the supported interval [{float(t0)}, {t_end}] "
+            f"(t0 + (n_basis - degree) * spacing); got values in "
+            f"[{float(t.detach().min())}, {float(t.detach().max())}]"
+        )
+
+
 def bspline_basis(
     t: ArrayLike,
     n_basis: int,
@@ -149,16 +163,9 @@ def bspline_basis(
     derivative = _check_int("derivative", derivative, 0)
     t = _as_time_vector(t)
     n_seg = n_basis - degree
+    _check_interval(t, n_seg, t0, spacing)
     x = (t - float(t0)) / float(spacing)
     xd = x.detach()
-    tol = 64.0 * torch.finfo(t.dtype).eps * max(1.0, float(n_seg))
-    if bool(((xd < -tol) | (xd > n_seg + tol) | ~torch.isfinite(xd)).any()):
-        t_end = float(t0) + n_seg * float(spacing)
-        raise ValueError(
-            f"t must lie in the supported interval [{float(t0)}, {t_end}] "
-            f"(t0 + (n_basis - degree) * spacing); got values in "
-            f"[{float(t.detach().min())}, {float(t.detach().max())}]"
-        )
     out = t.new_zeros(t.shape[0], n_basis)
     if derivative > degree:
         return out
@@ -402,6 +409,11 @@ class BSplineTrajectory(nn.Module):
         if cached and not t.requires_grad:
             return self._cache[4]
         tt = t.to(dtype=dtype, device=device)
+        if torch.finfo(t.dtype).eps > torch.finfo(dtype).eps:
+            # checked at t's own precision, then clamped: a float32 end time such as 0.6f
+            # (0.6000000238) must not fail the float64 check
+            _check_interval(t, self.n_basis - self.degree, self.t0, self.spacing)
+            tt = tt.clamp(self.t0, self.t_end)
         b0, b1, b2 = (
             bspline_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r) for r in range(3)
         )
