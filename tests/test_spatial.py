@@ -501,3 +501,27 @@ def test_integer_rotation_vectors_are_refused():
         with pytest.raises(TypeError, match="expected a floating-point tensor, got dtype "
                                             "torch.int64"):
             fn(torch.tensor([0, 0, 1]))
+
+
+def test_shape_checks_of_the_conversions():
+    """Wrong trailing shapes were taken silently: principal moments (3,) broadcast as a row
+    of the inertia, a 4-vector gave a (5,) quaternion, a 3x4 matrix a rotation vector."""
+    from torchcmtm.spatial import (
+        inertia_matrix,
+        matrix_to_quat,
+        rotvec_to_quat,
+        so3_log,
+        so3_right_jacobian_jet,
+    )
+
+    f64 = dict(dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"inertia_com must have shape \(\*, 3, 3\), got \(3,\)"):
+        inertia_matrix(torch.tensor(2.0, **f64), torch.zeros(3, **f64),
+                       torch.tensor([1.0, 2.0, 3.0], **f64))
+    with pytest.raises(ValueError, match=r"q must have shape \(\*, 3\), got \(4,\)"):
+        rotvec_to_quat(torch.randn(4, **f64))
+    for fn in (so3_log, matrix_to_quat):
+        with pytest.raises(ValueError, match=r"R must have shape \(\*, 3, 3\), got \(3, 4\)"):
+            fn(torch.randn(3, 4, **f64))
+    with pytest.raises(ValueError, match="qdd needs qd"):
+        so3_right_jacobian_jet(torch.randn(3, **f64), None, torch.randn(3, **f64))

@@ -10,7 +10,9 @@ Conventions (shared by the whole library):
 
 These are the unchecked primitives of the library's hot paths: they assume real
 floating-point tensors of the stated shapes (the public functions of the other modules
-check their inputs before calling them); only the dtype of the SO(3) series input is checked.
+check their inputs before calling them); only the dtype of the SO(3) series input and the
+trailing shapes of :func:`inertia_matrix`, :func:`matrix_to_quat` (and so :func:`so3_log`)
+and :func:`rotvec_to_quat` are checked.
 
 Notation table (code name -> symbol -> equation):
 
@@ -87,6 +89,13 @@ def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
                           lambda: table[name].to(dtype=like.dtype, device=like.device))
 
 
+def _require_shape(name: str, x: Tensor, trailing: tuple[int, ...]) -> None:
+    """ValueError unless ``x`` ends in the dimensions ``trailing`` (shape only)."""
+    if tuple(x.shape[x.ndim - len(trailing):]) != trailing or x.ndim < len(trailing):
+        want = ", ".join(map(str, trailing))
+        raise ValueError(f"{name} must have shape (*, {want}), got {tuple(x.shape)}")
+
+
 def mm(a: Tensor, b: Tensor) -> Tensor:
     """``a @ b`` for batches of small matrices a (*, n, k), b (*, k, m), broadcasting.
 
@@ -161,6 +170,8 @@ def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
     centre of mass (axes of the local frame) -> (*, 6, 6).  Equals
     ``pinocchio.Inertia(m, c, I_c).matrix()``.
     """
+    _require_shape("com", com, (3,))
+    _require_shape("inertia_com", inertia_com, (3, 3))
     m = mass[..., None, None]
     C = skew(com)
     eye = torch.eye(3, dtype=C.dtype, device=C.device)
@@ -436,6 +447,8 @@ def so3_right_jacobian_jet(
     pass ``qd=None`` for J_r alone and ``qdd=None`` for ``(J_r, dJ_r/dt)``.  Returns
     (*, 3, 3) tensors (None where not requested).
     """
+    if qd is None and qdd is not None:
+        raise ValueError("so3_right_jacobian_jet: qdd needs qd (pass zeros for a jet at rest)")
     s = (q * q).sum(-1)
     _, a, b = (c[..., None, None] for c in so3_coefficients(s))
     Q = skew(q)
@@ -477,6 +490,7 @@ def matrix_to_quat(R: Tensor) -> Tensor:
     R: (*, 3, 3) -> (*, 4) with w >= 0.  Shepperd's method: the largest of the four
     candidates is used, so it is accurate for every rotation.
     """
+    _require_shape("R", R, (3, 3))
     m = R
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     cands = torch.stack(
@@ -514,6 +528,7 @@ def quat_to_rotvec(quat: Tensor) -> Tensor:
 
 def rotvec_to_quat(q: Tensor) -> Tensor:
     """Unit quaternion ``(x, y, z, w)`` of a rotation vector. (*, 3) -> (*, 4)."""
+    _require_shape("q", q, (3,))
     # with u = |q| / 2: sin(u) / |q| = alpha(u^2) / 2 and cos(u) = 1 - u^2 a(u^2)
     u2 = (q * q).sum(-1) / 4
     alpha, a, _ = so3_coefficients(u2)
