@@ -364,13 +364,14 @@ def test_index_tables_of_a_branched_tree():
 def test_per_dof_takes_each_dofs_link_and_link_sums_add_them():
     tree, _ = _mixed_model(floating=True)
     chain = rb.torch_model("ur5")
+    g = torch.Generator().manual_seed(3)          # seeded: the sums' rounding is then fixed
     for model in (tree, chain):
-        x = torch.randn(2, model.n_links, 5, dtype=torch.float64)
+        x = torch.randn(2, model.n_links, 5, dtype=torch.float64, generator=g)
         got = model.per_dof(x, -2)
         assert got.shape == (2, model.nv, 5)
         for r in range(model.nv):
             assert torch.equal(got[:, r], x[:, int(model.dof_link[r])])
-        y = torch.randn(2, model.nv, 5, dtype=torch.float64)
+        y = torch.randn(2, model.nv, 5, dtype=torch.float64, generator=g)
         sums = model.link_sums(y, -2)                 # the adjoint: sums over each link's DoFs
         assert sums.shape == x.shape
         for j in range(model.n_links):

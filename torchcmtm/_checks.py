@@ -8,10 +8,12 @@ checked and a ValueError names the offending argument.
 from __future__ import annotations
 
 import contextlib
+import numbers
 import operator
 import reprlib
 from collections.abc import Callable, Iterator
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -64,6 +66,33 @@ def check_flag(name: str, x) -> bool:
     if not isinstance(x, bool):
         raise TypeError(f"{name} must be a bool, got {x!r}")
     return x
+
+
+def as_real(name: str, x, none: bool = False) -> float | None:
+    """``x`` as a float: a Python or NumPy real number or a 0-d real tensor (not a bool or a
+    string); with ``none``, None passes as None.  TypeError otherwise."""
+    if x is None and none:
+        return None
+    kind = getattr(getattr(x, "dtype", None), "kind", None)              # NumPy
+    if isinstance(x, Tensor):
+        ok = x.ndim == 0 and not x.is_complex() and x.dtype != torch.bool
+    elif kind is not None:
+        ok = getattr(x, "ndim", None) == 0 and kind in "fiu"
+    else:
+        ok = isinstance(x, numbers.Real) and not isinstance(x, bool)
+    if not ok:
+        raise TypeError(f"{name} must be a real number{' or None' if none else ''}, got {x!r}")
+    return float(x)
+
+
+def check_int(name: str, x, minimum: int) -> int:
+    """``x`` as an int ``>= minimum``: a Python or NumPy integer (not a bool); TypeError or
+    ValueError otherwise."""
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+        raise TypeError(f"{name} must be an int >= {minimum}, got {type(x).__name__}")
+    if x < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {x}")
+    return int(x)
 
 
 def check_model(model) -> None:

@@ -17,11 +17,10 @@ import math
 from collections.abc import Sequence
 from typing import Union
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_values
+from ._checks import check_int, check_values
 
 __all__ = [
     "waypoint_penalty",
@@ -263,12 +262,5 @@ def nonadjacent_pairs(
     Ordered lexicographically, e.g. ``n_points=5, min_gap=2`` gives
     ``[[0, 2], [0, 3], [0, 4], [1, 3], [1, 4], [2, 4]]``.
     """
-    checked = []
-    for name, value, minimum in (("n_points", n_points, 0), ("min_gap", min_gap, 1)):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-            raise TypeError(f"{name} must be an int >= {minimum}, got {type(value).__name__}")
-        if value < minimum:
-            raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
-        checked.append(int(value))
-    n, gap = checked
+    n, gap = check_int("n_points", n_points, 0), check_int("min_gap", min_gap, 1)
     return torch.triu_indices(n, n, offset=gap, device=device).T.contiguous()

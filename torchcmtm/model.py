@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import copy
 import math
-import numbers
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -40,7 +39,7 @@ import torch
 from torch import Tensor
 
 from ._cache import SharedCache
-from ._checks import as_index, check_flag, check_floating
+from ._checks import as_index, as_real, check_flag, check_floating
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -644,23 +643,6 @@ def _check_bool(where: str, arg: str, x) -> None:
     check_flag(f"{where}: {arg}", x)
 
 
-def _real(where: str, arg: str, x, none: bool = False) -> float | None:
-    """``x`` as a float: a Python or NumPy real number or a 0-d real tensor (not a bool)."""
-    if x is None and none:
-        return None
-    kind = getattr(getattr(x, "dtype", None), "kind", None)              # NumPy
-    if isinstance(x, Tensor):
-        ok = x.ndim == 0 and not x.is_complex() and x.dtype != torch.bool
-    elif kind is not None:
-        ok = getattr(x, "ndim", None) == 0 and kind in "fiu"
-    else:
-        ok = isinstance(x, numbers.Real) and not isinstance(x, bool)
-    if not ok:
-        raise TypeError(f"{where}: {arg} must be a real number{' or None' if none else ''}, "
-                        f"got {x!r}")
-    return float(x)
-
-
 def _array(where: str, arg: str, x, shape: tuple[int, ...]) -> Tensor:
     """``x`` (a sequence, NumPy array or tensor of real numbers) as a new float64 tensor of
     ``shape`` with finite entries."""
@@ -732,7 +714,7 @@ class ModelBuilder:
 
     def _body(self, where: str, mass, com, inertia) -> Tensor:
         """The checked spatial inertia (6, 6) of ``mass``, ``com``, ``inertia`` (about the COM)."""
-        m = _real(where, "mass", mass)
+        m = as_real(f"{where}: mass", mass)
         if not math.isfinite(m):
             raise ValueError(f"{where}: mass must be a finite number, got {m}")
         if m < 0:
@@ -811,14 +793,14 @@ class ModelBuilder:
                 raise ValueError(f"add_joint {name!r}: axis must be a non-zero finite vector, "
                                  f"got {ax.tolist()}")
             ax = ax / n
-        lo, hi = (_real(where, arg, x, none=True) for arg, x in (("lower", lower),
+        lo, hi = (as_real(f"{where}: {arg}", x, none=True) for arg, x in (("lower", lower),
                                                                  ("upper", upper)))
         for arg, x in (("lower", lo), ("upper", hi)):
             if x is not None and math.isnan(x):
                 raise ValueError(f"{where}: {arg} must be a number, got nan")
         if lo is not None and hi is not None and lo > hi:
             raise ValueError(f"{where}: lower = {lo} is greater than upper = {hi}")
-        vlim, tlim = (_real(where, arg, x, none=True) for arg, x in
+        vlim, tlim = (as_real(f"{where}: {arg}", x, none=True) for arg, x in
                       (("velocity_limit", velocity_limit), ("effort_limit", effort_limit)))
         for arg, x in (("velocity_limit", vlim), ("effort_limit", tlim)):
             if x is not None and not x >= 0:

@@ -17,7 +17,6 @@ degree 4 spaced 0.1 s apart -- therefore spans exactly ``[0, 2]`` s.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 from fractions import Fraction
 from functools import cache
@@ -27,6 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ._checks import as_real, check_int
+
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
 ArrayLike = Union[Tensor, np.ndarray, Sequence[float], float]
@@ -34,32 +35,12 @@ Constraint = tuple[float, int, ArrayLike]
 _Mats = tuple[Tensor, Tensor, Tensor]
 
 
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int >= {minimum}, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value}")
-    return int(value)
-
-
-def _check_real(name: str, value: object) -> float:
-    """``value`` as a float: a Python or NumPy real number or a 0-d real tensor (not a bool
-    or a string)."""
-    ok = (isinstance(value, Tensor) and value.ndim == 0 and not value.is_complex()
-          and value.dtype != torch.bool) or (
-        isinstance(value, (numbers.Real, np.floating, np.integer))
-        and not isinstance(value, (bool, np.bool_)))
-    if not ok:
-        raise TypeError(f"{name} must be a real number, got {value!r}")
-    return float(value)
-
-
 def _check_layout(n_basis: int, degree: int, t0: float, spacing: float) -> None:
-    degree = _check_int("degree", degree, 1)
-    n_basis = _check_int("n_basis", n_basis, 1)
+    degree = check_int("degree", degree, 1)
+    n_basis = check_int("n_basis", n_basis, 1)
     if n_basis <= degree:
         raise ValueError(f"n_basis must be > degree (= {degree}), got n_basis={n_basis}")
-    t0, spacing = _check_real("t0", t0), _check_real("spacing", spacing)
+    t0, spacing = as_real("t0", t0), as_real("spacing", spacing)
     if not math.isfinite(t0):
         raise ValueError(f"t0 must be finite, got {t0}")
     if not (math.isfinite(spacing) and spacing > 0.0):
@@ -160,7 +141,7 @@ def bspline_basis(
     :class:`BSplineTrajectory` caches its basis matrices so repeated forwards do not repeat it.
     """
     _check_layout(n_basis, degree, t0, spacing)
-    derivative = _check_int("derivative", derivative, 0)
+    derivative = check_int("derivative", derivative, 0)
     t = _as_time_vector(t)
     n_seg = n_basis - degree
     _check_interval(t, n_seg, t0, spacing)
@@ -246,14 +227,14 @@ class BSplineTrajectory(nn.Module):
     ) -> None:
         super().__init__()
         _check_layout(n_basis, degree, t0, spacing)
-        dim = _check_int("dim", dim, 1)
+        dim = check_int("dim", dim, 1)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype}")
         for arg, x in (("batch_shape", batch_shape), ("constraints", constraints)):
             if not isinstance(x, Sequence) or isinstance(x, str):
                 raise TypeError(f"{arg} must be a sequence, got {x!r}")
         batch_shape = tuple(
-            _check_int(f"batch_shape[{k}]", b, 0) for k, b in enumerate(batch_shape)
+            check_int(f"batch_shape[{k}]", b, 0) for k, b in enumerate(batch_shape)
         )
         self.n_basis, self.dim, self.degree = int(n_basis), dim, int(degree)
         self.t0, self.spacing = float(t0), float(spacing)
@@ -304,8 +285,8 @@ class BSplineTrajectory(nn.Module):
             if not (isinstance(item, (tuple, list)) and len(item) == 3):
                 raise ValueError(f"{name} must be a (t_c, derivative_order, value) triple")
             t_c, order, value = item
-            order = _check_int(f"{name} derivative_order", order, 0)
-            t_c = _check_real(f"{name} time", t_c)
+            order = check_int(f"{name} derivative_order", order, 0)
+            t_c = as_real(f"{name} time", t_c)
             if value is None or isinstance(value, (str, bytes, bool)):
                 raise TypeError(f"{name} value must be a float or an array of floats, "
                                 f"got {value!r}")
