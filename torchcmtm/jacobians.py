@@ -692,11 +692,9 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    f_ext = check_f_ext(model, f_ext, batch)
-    if f_ext is not None:                     # its batch dims may extend the state's
-        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
-        q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    state, g, f_ext, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext)
+    q, qd, qdd = state.values()
+    wm = world_motion(model, q, qd, qdd, g)
     sel = _link_selection(model, links)
     C = _force_columns(model, wm)
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
@@ -719,21 +717,30 @@ def _torque_factors(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc, 
                                                             wm.alpha, f_ext)
 
 
-def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
-                     chunk_size: int | None, out_shape: tuple[int, ...] | None = None):
-    """``run(model, **vectors, base_acc, f_ext)`` over chunks of the batch (``_batching``).
-
-    ``vectors`` are (*B, n) inputs; gravity becomes the base acceleration; ``chunk_size``
-    -1 picks :func:`~torchcmtm._batching.default_chunk`; ``out_shape`` as
-    :func:`~torchcmtm._batching.in_chunks`.
-    """
+def _state_inputs(model: Model, vectors: dict[str, Tensor], batch: torch.Size, gravity, f_ext
+                  ) -> tuple[dict[str, Tensor], Tensor | None, Tensor | None, torch.Size]:
+    """The checked base acceleration (from gravity) and external wrenches, the full batch
+    shape and the (*B, n) ``vectors`` expanded to it (views): gravity and ``f_ext`` may carry
+    batch dims the state lacks."""
     g, f_ext = base_acceleration(model, gravity, batch), check_f_ext(model, f_ext, batch)
     if g is not None:
         batch = torch.broadcast_shapes(batch, g.shape[:-1])
     if f_ext is not None:
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    return {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}, g, f_ext, batch
+
+
+def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
+                     chunk_size: int | None, out_shape: tuple[int, ...] | None = None):
+    """``run(model, **vectors, base_acc, f_ext)`` over chunks of the batch (``_batching``).
+
+    ``vectors`` are (*B, n) inputs; gravity becomes the base acceleration
+    (:func:`_state_inputs`); ``chunk_size`` -1 picks
+    :func:`~torchcmtm._batching.default_chunk`; ``out_shape`` as
+    :func:`~torchcmtm._batching.in_chunks`.
+    """
+    vectors, g, f_ext, batch = _state_inputs(model, vectors, batch, gravity, f_ext)
     chunk = default_chunk(model) if chunk_size == -1 else check_chunk_size(chunk_size)
-    vectors = {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}  # views
     return in_chunks(run, model, dict(vectors, base_acc=g, f_ext=f_ext),
                      dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk,
                      out_shape)
