@@ -22,8 +22,6 @@ Run: ``python examples/identify_panda.py [--out DIR] [--sigma 0.1] [--seed 0]``.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import math
 import sys
@@ -51,9 +49,8 @@ def panda_urdf() -> Path:
 
 
 def load_panda() -> Model:
-    """The URDF model; the parser's notes on unknown tags are silenced, warnings printed."""
-    with warnings.catch_warnings(record=True) as caught, \
-            contextlib.redirect_stderr(io.StringIO()):
+    """The URDF model; its warnings printed as notes."""
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model = Model.from_urdf(panda_urdf())
     for w in caught:

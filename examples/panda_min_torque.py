@@ -47,8 +47,6 @@ tests (samples every 50 ms).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
 import math
 import sys
@@ -115,14 +113,12 @@ def panda_urdf() -> Path:
 
 
 def load_panda() -> tc.Model:
-    """The Panda model, without the expected mimic warning and the URDF reader's notes.
+    """The Panda model, without the expected mimic warning.
 
     The URDF's ``panda_finger_joint2`` mimics ``panda_finger_joint1``; torchcmtm keeps it as
     an independent joint (as Pinocchio does) and this example holds both fingers fixed.
-    pytorch-kinematics' URDF reader writes a line to stderr for each ``<dynamics>`` attribute
-    it does not know, which is noise here.
     """
-    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+    with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="mimic joints are treated as independent")
         return tc.Model.from_urdf(panda_urdf())
 

@@ -48,9 +48,9 @@ the joint-1 limit stalls with the other limits violated.  The example solves it 
    Jacobian (:func:`~torchcmtm.torque_jacobian`, eqs. 39, 78) and link Jacobians
    (:func:`~torchcmtm.link_motion_jacobian`, eqs. 57, 59) chained with the B-spline bases;
    L-BFGS then starts on a well-scaled problem.  The L-BFGS gradients come from plain
-   autograd through the layer by default: on CPUs it is faster than its analytical backward
-   (``--grad analytical``).  Stage 3 stops once the 1 ms check holds with margins (0.097 N m,
-   19.7 N m, 0.101 m, 1 mm).
+   autograd through the layer by default; its analytical backward (``--grad analytical``)
+   takes about as long on CPUs (within 20 %, bench/optim_step.py).  Stage 3 stops once
+   the 1 ms check holds with margins (0.097 N m, 19.7 N m, 0.101 m, 1 mm).
 
 If stage 1 misses its targets or stage 3 is not accepted, the next seed of ``Settings.seeds``
 is tried (seeds 0, 1 and 2 each meet every constraint on their own).  Finally every
@@ -713,8 +713,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--quick", action="store_true",
                     help="shortened setting for the tests (does not converge)")
     ap.add_argument("--grad", choices=("autograd", "analytical"), default="autograd",
-                    help="backward of InverseDynamics in stage 3: plain autograd (default, "
-                         "faster on CPUs) or the analytical torque Jacobian")
+                    help="backward of InverseDynamics in stage 3: plain autograd (default) "
+                         "or the analytical vector-Jacobian product (torque_vjp); about as "
+                         "fast on CPUs")
     ap.add_argument("--tau1-bound", choices=("norm", "components"), default="norm",
                     help="enforce the joint-1 limit on |tau_1| (default: then every component "
                          "in any frame is below it) or only on its components in joint 1's "

@@ -125,7 +125,7 @@ def test_variation_of_X_is_X_times_xi_cross():
         dX = jacfwd(X_of)(torch.zeros((), dtype=F64))
         dxi = S_matrix(X.v, X.vd) @ dx
         close(dX, to_matrix(X) @ xi_cross(dxi), 1e-14)
-        # the plain dx in place of dxi is wrong (ERRATA sec. 2: 1.19)
+        # the plain dx in place of dxi is wrong (docs/equations.md sec. 2)
         assert float(torch.linalg.norm(dX - to_matrix(X) @ xi_cross(dx))) > 1e-2
 
 

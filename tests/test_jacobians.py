@@ -350,10 +350,13 @@ def test_selection_errors():
     q = torch.zeros(6, dtype=F64)
     with pytest.raises(IndexError, match="out of range"):
         link_motion_jacobian(model, q, links=[6])
-    with pytest.raises(KeyError, match="'nope'"):
+    with pytest.raises(KeyError, match=r"links: 'nope' is not a link.*links: \['shoulder_link'"):
         link_force_jacobian(model, q, links="nope")
-    with pytest.raises(KeyError, match="'nope'"):
-        torque_jacobian(model, q, rows=["nope"])
+    with pytest.raises(KeyError, match=r"rows\[1\]: joint name 'nope' is not a moving joint"):
+        torque_jacobian(model, q, rows=[0, "nope"])
+    with pytest.raises(KeyError, match="'tool0' is a frame on link 'wrist_3_link'"):
+        link_motion_jacobian(model, q, links="tool0")
+    assert link_motion_jacobian(model, q, links="shoulder_pan_joint").dq.shape[-3] == 1
     with pytest.raises(ValueError, match="coords"):
         torque_jacobian(model, q, coords="angle")
     with pytest.raises(ValueError, match=r"\bq must"):

@@ -6,6 +6,7 @@ import copy
 
 import pytest
 import torch
+import torch.autograd.forward_ad as fwAD
 from torch.autograd import gradcheck
 from torch.func import functional_call, grad, hessian, jacfwd, jacrev, vmap
 
@@ -244,12 +245,34 @@ def test_vmap_and_jacrev(coords):
     one = jacrev(layer, argnums=(0, 1, 2))(q[0], qd[0], qdd[0])
     assert max(rel(a, b[0]) for a, b in zip(one, ref)) < 1e-12
     assert rel(jacfwd(plain)(q[0], qd[0], qdd[0]), ref[0][0]) < 1e-12
-    # forward mode differentiates the plain forward (inside jacfwd nothing requires grad);
-    # forward over reverse meets the analytical backward's Function, which has no jvp
+    # forward mode, and forward over reverse, differentiate the plain forward
     assert rel(jacfwd(layer)(q[0].clone().requires_grad_(True), qd[0], qdd[0]),
                ref[0][0]) < 1e-12
-    with pytest.raises(NotImplementedError, match="jvp"):
-        hessian(lambda x: layer(x, qd[0], qdd[0]).sum())(q[0])
+    H = hessian(lambda x: layer(x, qd[0], qdd[0]).sum())(q[0])
+    H_ref = hessian(lambda x: plain(x, qd[0], qdd[0]).sum())(q[0])
+    assert H.abs().max() > 0.1 and rel(H, H_ref) < 1e-12
+
+
+def test_forward_mode_with_learnable_parameters():
+    """jacfwd, jvp and forward_ad dual numbers through layers whose model parameters require
+    grad (so that the analytical backward's Function would apply) equal plain autograd."""
+    q, qd, qdd = state(TREE, (), seed=29)
+    robot = ModelModule(TREE, learnable=("mass", "com"))
+    layer = InverseDynamics(robot, coords="q")
+    plain = InverseDynamics(robot, coords="q", analytical_grad=False)
+    fd, fd_plain = (tc.ForwardDynamics(robot, analytical_grad=ad) for ad in (True, False))
+    for f, ref in ((layer, plain), (fd, fd_plain)):
+        J, J_ref = (jacfwd(g, argnums=(0, 1, 2))(q, qd, qdd) for g in (f, ref))
+        assert max(rel(a, b) for a, b in zip(J, J_ref)) < 1e-12
+        t = torch.randn(q.shape, generator=torch.Generator().manual_seed(30), dtype=F64)
+        _, u = torch.func.jvp(lambda x, f=f: f(x, qd, qdd), (q,), (t,))
+        assert rel(u, J_ref[0] @ t) < 1e-12
+        with fwAD.dual_level():
+            u = fwAD.unpack_dual(f(fwAD.make_dual(q, t), qd, qdd)).tangent
+        assert rel(u, J_ref[0] @ t) < 1e-12
+    # reverse mode still reaches the learnable parameters
+    layer(q, qd, qdd).sum().backward()
+    assert robot.mass.grad is not None and robot.mass.grad.abs().max() > 0
 
 
 def test_caches_first_filled_inside_transforms_keep_plain_tensors(monkeypatch):

@@ -323,6 +323,58 @@ def test_replace_batched_and_differentiable_parameters():
     close(masses.grad[0], w[0] @ ref, 1e-13)
 
 
+def _perturbed(model: Model, name: str, k: int, g: torch.Generator) -> torch.Tensor:
+    """``k`` physical variants of one model parameter (*k, ...)."""
+    x = getattr(model, name)
+    if name == "R_off":
+        from torchcmtm.spatial import so3_exp
+        return x @ so3_exp(0.3 * torch.randn(k, *x.shape[:-2], 3, generator=g, dtype=F64))
+    if name == "mass":
+        return x * (1 + torch.rand(k, *x.shape, generator=g, dtype=F64))
+    if name == "inertia":
+        return x * (1 + torch.rand(k, *x.shape[:-2], 1, 1, generator=g, dtype=F64))
+    return x + 0.05 * torch.randn(k, *x.shape, generator=g, dtype=F64)
+
+
+@pytest.mark.parametrize("name", ["R_off", "p_off", "mass", "com", "inertia"])
+def test_each_parameter_batched_alone(name):
+    """One parameter with a batch dim of 3 robots, the others unbatched: every result equals
+    the three single-robot results (each parameter's batch alone sets the batch)."""
+    import torchcmtm as tc
+    model = rb.torch_model("solo12")
+    g = torch.Generator().manual_seed(14)
+    values = _perturbed(model, name, 3, g)
+    batched = model.replace(**{name: values})
+    assert batched.param_batch == (3,)
+    q, qd, qdd = rb.random_state(model, seed=15)
+    w = torch.randn(model.nv, generator=g, dtype=F64)
+    funcs = {"fk": lambda m: forward_kinematics(m, q, qd, qdd).vd,
+             "id": lambda m: inverse_dynamics(m, q, qd, qdd).tau,
+             "id_ad": lambda m: tc.inverse_dynamics_ad(m, q, qd, qdd),
+             "jac": lambda m: torch.cat(tc.torque_jacobian(m, q, qd, qdd), -1),
+             "vjp": lambda m: torch.cat(tc.torque_vjp(m, q, qd, qdd, w), -1),
+             "motion": lambda m: torch.cat(tc.link_motion_jacobian(m, q, qd, qdd), -1),
+             "force": lambda m: torch.cat(tc.link_force_jacobian(m, q, qd, qdd), -1),
+             "wrench": lambda m: torch.cat(tc.joint_wrench_jacobian(m, q, qd, qdd), -1),
+             "M": lambda m: tc.mass_matrix(m, q),
+             "fd": lambda m: tc.forward_dynamics(m, q, qd, w),
+             "fd_der": lambda m: torch.cat(tc.forward_dynamics_derivatives(m, q, qd, w)[1:], -1),
+             "Y": lambda m: tc.joint_torque_regressor(m, q, qd, qdd),
+             "h": lambda m: tc.centroidal_momentum(m, q, qd, qdd).h}
+    for key, f in funcs.items():
+        got = f(batched)
+        assert got.shape[0] == 3, key
+        for k in range(3):
+            close(got[k], f(model.replace(**{name: values[k]})), 1e-12)
+
+
+def test_replace_refuses_parameter_batches_that_do_not_broadcast():
+    model = rb.torch_model("ur5")
+    batched = model.replace(mass=model.mass.expand(3, -1).clone())
+    with pytest.raises(ValueError, match="batch shapes do not broadcast.*mass.*com"):
+        batched.replace(com=model.com.expand(2, -1, -1).clone())
+
+
 def test_replace_unknown_parameter():
     with pytest.raises(KeyError, match="masses"):
         rb.torch_model("ur5").replace(masses=torch.ones(6, dtype=F64))

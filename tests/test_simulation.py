@@ -170,6 +170,24 @@ def test_q_coordinate_derivatives_match_autograd(name):
         close(got, want, 1e-12)
 
 
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_derivatives_share_the_batch_of_gravity_and_f_ext(coords):
+    """Gravity (4, 1, 3) and f_ext (3, L, 6) on one state: every field is (4, 3, ...), each
+    entry the single-load result (``dtau`` depends on q alone and is expanded)."""
+    _, _, model = rb.tree("floating_branched", seed=23)
+    q, qd, tau = rb.random_state(model, 24)
+    g = torch.Generator().manual_seed(25)
+    grav = torch.randn(4, 1, 3, generator=g, dtype=F64)
+    f = wrenches(model, 26, batch=(3,))
+    d = forward_dynamics_derivatives(model, q, qd, tau, grav, f, coords)
+    for field in d:
+        assert field.shape[:2] == (4, 3)
+    for i, j in ((0, 0), (3, 2)):
+        one = forward_dynamics_derivatives(model, q, qd, tau, grav[i, 0], f[j], coords)
+        for a, b in zip(d, one):
+            close(a[i, j], b, 1e-14)
+
+
 def test_jet_inverse_inverts_the_coordinate_jacobian():
     """The closed-form ``J^{-1}`` of the q-coordinate derivatives, also for rotation angles
     beyond pi (up to just below 2 pi, where ``J_r`` becomes singular)."""
@@ -257,11 +275,9 @@ def test_layer_gradcheck(coords):
 
 @pytest.mark.parametrize("coords", ["tangent", "q"])
 def test_layer_gradients_equal_plain_autograd(coords):
-    """All inputs at once: q, qd, tau, gravity, f_ext and the model parameters.
-
-    Rotations and inertia tensors are compared on their meaningful directions: the tangent
-    of SO(3) (skew part of R^T G) and symmetric perturbations (G + G^T).
-    """
+    """All inputs at once: q, qd, tau, gravity, f_ext and the model parameters, every entry
+    (also the directions off symmetric inertias and rotation R_off, along which the
+    implicit function theorem does not give the forward's derivative)."""
     _, _, base = rb.tree("floating_branched", seed=17)
     q, qd, tau = (x.requires_grad_() for x in rb.random_state(base, 18, batch=(2,)))
     f = wrenches(base, 19, batch=(2,)).requires_grad_()
@@ -274,13 +290,7 @@ def test_layer_gradients_equal_plain_autograd(coords):
         model, q, qd, tau, grav, f, coords, analytical)).sum(), xs)
         for analytical in (True, False))
     names = ("q", "qd", "tau", "f_ext", "gravity", *params)
-    R = base.R_off
     for name, a, b in zip(names, got, want):
-        if name == "R_off":
-            a, b = R.mT @ a, R.mT @ b
-            a, b = a - a.mT, b - b.mT
-        elif name == "inertia":
-            a, b = a + a.mT, b + b.mT
         assert rb.rel_err(a, b) <= 1e-12, name
 
 
@@ -321,8 +331,10 @@ def test_layer_under_torch_func():
                                                                                     tau[0])
     for a, b in zip(Jf, J):
         close(a, b, 1e-12)
-    with pytest.raises(NotImplementedError):                  # forward over reverse
-        torch.func.hessian(lambda a: forward_dynamics_ad(model, a, qd[0], tau[0]).sum())(q[0])
+    H, H_ref = (torch.func.hessian(lambda a, ad=ad: forward_dynamics_ad(
+        model, a, qd[0], tau[0], analytical_grad=ad).sum())(q[0]) for ad in (True, False))
+    assert H.abs().max() > 0.1                                # forward over reverse
+    close(H, H_ref, 1e-12)
 
 
 def test_module_with_learnable_inertia():

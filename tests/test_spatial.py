@@ -1,5 +1,6 @@
 """Spatial algebra and SO(3) maps (torchcmtm.spatial) against Pinocchio, dense algebra,
-autodiff definitions and a 100-digit mpmath reference (Sec. III.A, ERRATA secs. 1 and 6)."""
+autodiff definitions and a 100-digit mpmath reference (Sec. III.A, docs/equations.md secs. 1
+and 6)."""
 
 from __future__ import annotations
 

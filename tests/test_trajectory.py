@@ -200,15 +200,22 @@ def _check_constraints(traj: BSplineTrajectory, constraints, atol: float = 1e-12
         torch.testing.assert_close(got, want.expand_as(got), rtol=0, atol=tol)
 
 
+def test_layout_arguments_are_keyword_only():
+    """``BSplineTrajectory(24, 5, 4)`` must not read 4 as ``t0`` (``bspline_support(24, 4)``
+    reads it as the degree)."""
+    with pytest.raises(TypeError, match="positional"):
+        BSplineTrajectory(24, 5, 4)
+
+
 @pytest.mark.parametrize("degree", DEGREES)
 def test_module_derivatives_vs_autograd(degree):
     n, dim, h = 12, 3, 0.1
     traj = BSplineTrajectory(
         n,
         dim,
-        0.0,
-        h,
-        degree,
+        t0=0.0,
+        spacing=h,
+        degree=degree,
         batch_shape=(3,),
         init=torch.randn(3, n, dim, generator=_gen(2), dtype=F64),
     )

@@ -284,6 +284,27 @@ def test_massless_links_single_warning() -> None:
     assert tree.links["b"].has_inertial
 
 
+def test_parser_notes_on_unread_elements_are_not_printed(capfd) -> None:
+    """Tags and attributes the library does not read (a transmission, joint dynamics) give
+    no output; the parser's other notes (a scalar element given twice) one warning."""
+    body = f'<axis xyz="0 0 1"/>{LIMIT}<dynamics damping="0.1" friction="0" K="3"/>'
+    extra = ('<transmission name="t"><type>SimpleTransmission</type><joint name="j">'
+             '<hardwareInterface>EffortJointInterface</hardwareInterface><role>x</role>'
+             '</joint><actuator name="m"><mechanicalReduction>1</mechanicalReduction>'
+             '</actuator></transmission>')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tree = read_urdf(robot(link("a"), link("b"), joint("j", "a", "b", body=body), extra))
+    assert tree.joints[0].name == "j"
+    assert capfd.readouterr().err == ""
+    twice = robot(link("a"), '<link name="b"><inertial><mass value="1"/><mass value="2"/>'
+                  '<inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial></link>',
+                  joint("j", "a", "b"))
+    with pytest.warns(UserWarning, match="parser notes: Scalar element defined multiple times"):
+        read_urdf(twice)
+    assert capfd.readouterr().err == ""
+
+
 # --------------------------------------------------------------------------- validation errors
 
 INVALID = {

@@ -54,6 +54,22 @@ def under_func_transform() -> bool:
     return torch._C._functorch.peek_interpreter_stack() is not None
 
 
+def forward_ad_active() -> bool:
+    """Whether forward-mode AD may differentiate the call: inside ``torch.func.jvp`` /
+    ``jacfwd`` / ``hessian`` (at any level of the transform stack) or a
+    ``torch.autograd.forward_ad.dual_level``.  False while ``torch.compile`` traces (dynamo
+    cannot inspect the transform stack)."""
+    from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
+    from torch.autograd import forward_ad
+
+    if torch.compiler.is_compiling():
+        return False
+    if getattr(forward_ad, "_current_level", -1) >= 0:
+        return True
+    jvp = torch._C._functorch.TransformType.Jvp
+    return any(i.key() == jvp for i in retrieve_all_functorch_interpreters())
+
+
 def check_chunk_size(chunk_size) -> int | None:
     """``chunk_size`` as given (a positive int, or None for no chunking); TypeError or
     ValueError otherwise (-1, the functions' "pick one", is resolved before)."""

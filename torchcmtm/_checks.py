@@ -50,13 +50,13 @@ def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "q
     qdd = torch.zeros_like(qd) if qdd is None else _tensor(names[2], qdd, model, model.nv)
     try:
         batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1],
-                                       model.R_off.shape[:-3], model.mass.shape[:-1])
+                                       model.param_batch)
     except RuntimeError:
         shapes = dict(zip(names, (q, qd, qdd)))
         raise ValueError(
             f"{', '.join(given)} and the model's parameters have batch shapes that do not "
             "broadcast: " + ", ".join(f"{n} {tuple(shapes[n].shape[:-1])}" for n in given)
-            + f", model {tuple(model.R_off.shape[:-3])}") from None
+            + f", model {tuple(model.param_batch)}") from None
     return q, qd, qdd, batch
 
 
@@ -148,14 +148,20 @@ def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "i
     """Indices in ``[0, n)`` from one index or name, or an ordered sequence of them (list,
     tuple, range, 1-d tensor or array); names are looked up by ``by_name``, integers go
     through :func:`as_index`."""
+    def look_up(arg: str, v: str) -> int:
+        try:
+            return by_name(v)
+        except KeyError as e:
+            raise KeyError(f"{arg}: {e.args[0]}") from None
+
     ndim = getattr(x, "ndim", None)
     if isinstance(x, str) or (ndim == 0 if ndim is not None else hasattr(type(x), "__index__")):
-        return [by_name(x) if isinstance(x, str) else as_index(name, x, n, of)]
+        return [look_up(name, x) if isinstance(x, str) else as_index(name, x, n, of)]
     if isinstance(x, (set, frozenset, dict)) or not hasattr(x, "__iter__"):
         raise TypeError(f"{name} must be an index, a name or an ordered sequence of them, "
                         f"got {type(x).__name__}")
-    return [by_name(v) if isinstance(v, str) else as_index(f"{name}[{k}]", v, n, of)
-            for k, v in enumerate(x)]
+    return [look_up(f"{name}[{k}]", v) if isinstance(v, str)
+            else as_index(f"{name}[{k}]", v, n, of) for k, v in enumerate(x)]
 
 
 def check_floating(name: str, x, shape: str, last: int | None = None) -> None:

@@ -38,7 +38,8 @@ class CMTM(NamedTuple):
 
 
 def cmtm_mul(X1: CMTM, X2: CMTM) -> CMTM:
-    """Product ``X1 X2`` by the group law (eqs. 41-48; eq. 47 as corrected in ERRATA)."""
+    """Product ``X1 X2`` by the group law (eqs. 41-48; eq. 47 as corrected, see
+    docs/equations.md sec. 3)."""
     R = X1.R @ X2.R
     p = X1.p + (X1.R @ X2.p[..., None])[..., 0]
     v1 = vec(apply_A_inv, X2.R, X2.p, X1.v)  # A2^{-1} v1
@@ -49,7 +50,7 @@ def cmtm_mul(X1: CMTM, X2: CMTM) -> CMTM:
 
 
 def cmtm_inv(X: CMTM) -> CMTM:
-    """Inverse ``X(A, v, vd)^{-1} = X(A^{-1}, -A v, -A vd)`` (ERRATA sec. 2)."""
+    """Inverse ``X(A, v, vd)^{-1} = X(A^{-1}, -A v, -A vd)`` (docs/equations.md sec. 2)."""
     Rt = X.R.mT
     p = -(Rt @ X.p[..., None])[..., 0]
     return CMTM(Rt, p, -A_vec(X.R, X.p, X.v), -A_vec(X.R, X.p, X.vd))

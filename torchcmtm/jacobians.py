@@ -1,10 +1,12 @@
 """Analytical Jacobians of link motion (J), link forces (L), joint wrenches (N) and torques.
 
-Section IV and Appendices B-D of the paper, with the corrected eqs. 69, 71, 73, 74, 87 and 96
-of the ERRATA.  Variations are with respect to every joint's ``d chi = (d theta, d psi,
+Section IV and Appendices B-D of the paper, with the corrected equations of
+docs/equations.md secs. 4-5 (eqs. 69, 71, 73, 74, 87, 96: eqs. 71/96 are evaluated as the
+subtree sums below, eq. 74 in :func:`_descendant_columns`, the others enter through the
+factorisation of eq. 57).  Variations are with respect to every joint's ``d chi = (d theta, d psi,
 d psidot)`` (eq. 49), the tangent coordinates Pinocchio differentiates with respect to, or,
 with ``coords="q"``, with respect to the user's own ``(q, qdot, qddot)`` through the jet map
-of ERRATA sec. 6 (:func:`coordinate_jet`).
+of docs/equations.md sec. 6 (:func:`coordinate_jet`).
 
 How the pair blocks are formed
 ------------------------------
@@ -383,7 +385,7 @@ def _masked(mask: Tensor, x: Tensor) -> Tensor:
     return torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
-# --- coordinate maps (ERRATA sec. 6) -----------------------------------------------------------
+# --- coordinate maps (docs/equations.md sec. 6) ---------------------------------------------
 
 
 class CoordinateJet(NamedTuple):
@@ -440,7 +442,7 @@ def _with_columns(X: Tensor, idx: Tensor, new: Tensor) -> Tensor:
 
 
 class _JetGroup(NamedTuple):
-    """The jet of the joints of one multi-DoF type along the motion (ERRATA sec. 6).
+    """The jet of the joints of one multi-DoF type along the motion (docs/equations.md sec. 6).
 
     ``dofs (n, k)``: their DoF indices; ``J, Jd, Jdd (*B, n, k, k)``: the tangent map
     ``d theta = J dq`` and its first two time derivatives; ``psi, psid (*B, n, k)``: the
@@ -522,7 +524,7 @@ def _jet_weights(grp: _JetGroup) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> CoordinateJet | None:
-    """Jet map of ERRATA sec. 6 for every spherical and free joint (None if there are none).
+    """Jet map (docs/equations.md sec. 6) of every spherical and free joint (None if none).
 
     A spherical joint has ``R = exp([q x])``, ``theta``-tangent ``J = J_r(q)`` and
     ``psi = J_r qdot``, ``psidot = J_r qddot + Jd_r qdot``.  A free joint with
@@ -595,7 +597,7 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
     """Joint velocities ``(qd, qdd)`` (v layout: psi, psidot) from coordinate rates.
 
     For spherical joints ``psi = J_r(q) qdot``, ``psidot = J_r qddot + Jd_r qdot``
-    (ERRATA sec. 6); for a free root ``psi = [R^T pdot; J_r rdot]`` and its derivative;
+    (docs/equations.md sec. 6); for a free root ``psi = [R^T pdot; J_r rdot]`` and its derivative;
     revolute and prismatic joints are unchanged.  q, qdot, qddot (*B, nq) -> (*B, nv) twice.
     """
     q, qdot, qddot, _ = as_state(model, q, qdot, qddot, names=("q", "qdot", "qddot"))
@@ -638,7 +640,9 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    state, g, _, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, None)
+    q, qd, qdd = state.values()
+    wm = world_motion(model, q, qd, qdd, g)
     sel = _link_selection(model, links)
     C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
     R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
@@ -666,12 +670,15 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     """Jacobian ``L_j`` of every link's inertial force ``f_j`` (eqs. 60-64, corrected D).
 
     ``L_(j,k) = H_j J_(j,k)`` with ``H_j = [O, D_j, M_j]``.  Equals ``jacfwd`` of
-    ``inverse_dynamics(...).f_link`` w.r.t. the joint variations.  Returns
-    :class:`Jacobian`, each ``(*B, n_links, 6, nv)``.
+    ``inverse_dynamics(...).f_link`` w.r.t. the joint variations (for any ``f_ext``: local
+    external wrenches do not vary with the state).  Returns :class:`Jacobian`, each
+    ``(*B, n_links, 6, nv)``.
     """
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    wm = world_motion(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    state, g, _, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, None)
+    q, qd, qdd = state.values()
+    wm = world_motion(model, q, qd, qdd, g)
     sel = _link_selection(model, links)
     H = _force_blocks(_link_quantities(model, wm.R, wm.p, wm.nu))
     blocks = _pair_blocks(model, sel, H, _flat_columns(_force_columns(model, wm)))

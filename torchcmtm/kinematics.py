@@ -380,7 +380,7 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
 
 
 def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) -> Tensor | None:
-    """Base CMTM acceleration ``[-g; 0]`` (ERRATA sec. 7.5) from gravity (*, 3), or None;
+    """Base CMTM acceleration ``[-g; 0]`` (docs/equations.md sec. 7.5) from gravity (*, 3), or None;
     with ``batch``, the state's batch shape, a gravity batch that does not broadcast with
     it is refused."""
     if gravity is None:

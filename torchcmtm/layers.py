@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from ._batching import forward_ad_active
 from ._checks import as_state, as_vector, check_flag, check_model, index_list
 from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
@@ -261,7 +262,7 @@ class InverseDynamicsFunction(torch.autograd.Function):
     double backward (Hessians) works.
     Reverse mode only: forward-mode AD (``torch.func.jvp``/``jacfwd``) is not implemented;
     :func:`inverse_dynamics_ad` applies the Function only where a reverse-mode backward may
-    follow, and computes the plain forward otherwise.
+    follow and no forward-mode AD is active, and computes the plain forward otherwise.
     """
 
     generate_vmap_rule = True
@@ -336,9 +337,10 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
             :func:`~torchcmtm.velocity_from_qdot`.
         return_wrenches: also return the joint wrenches ``f_joint (*B, L, 6)``.
         analytical_grad: backward by :class:`InverseDynamicsFunction` (applied where grad
-            mode is on and an input or model parameter requires grad; elsewhere the plain
-            forward runs, which forward-mode AD differentiates); False: plain autograd
-            through the forward recursion (also forward over reverse).
+            mode is on, an input or model parameter requires grad and no forward-mode AD is
+            active; elsewhere the plain forward runs: forward mode (``jvp``, ``jacfwd``) and
+            forward over reverse (``hessian``) differentiate it by plain autograd); False:
+            plain autograd through the forward recursion everywhere.
 
     Returns:
         ``tau (*B, nv)``, or ``(tau, f_joint)``; the values of
@@ -351,10 +353,12 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     q, qd, qdd = _broadcast_state(model, q, qd, qdd)
     gravity = _gravity_tensor(model, gravity)
     # the Function only where a reverse-mode backward may follow (inside torch.func.grad, vjp
-    # and jacrev the inputs require grad); otherwise the plain forward, with the Function's
-    # values, which torch.compile traces as one graph (dynamo does not trace the Function
-    # when no input requires grad) and forward mode (jacfwd, jvp) differentiates
-    if not analytical_grad or not _needs_grad(model, q, qd, qdd, gravity, f_ext):
+    # and jacrev the inputs require grad) and no forward mode is active (the Function has no
+    # jvp); otherwise the plain forward, with the Function's values, which torch.compile
+    # traces as one graph (dynamo does not trace the Function when no input requires grad)
+    # and forward mode (jacfwd, jvp, hessian) differentiates
+    if not analytical_grad or forward_ad_active() \
+            or not _needs_grad(model, q, qd, qdd, gravity, f_ext):
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
     _check_axis_constant(model)
     out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
@@ -384,12 +388,12 @@ class InverseDynamics(nn.Module):
         coords, analytical_grad, return_wrenches: as :func:`inverse_dynamics_ad`.
 
     ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
-    ``torch.func.vmap``, ``grad``, ``vjp``, ``jacrev`` (and ``functional_call``); forward
-    mode (``jacfwd``, ``jvp``) differentiates the plain forward; forward over reverse
-    (``torch.func.hessian``) needs ``analytical_grad=False``.
+    ``torch.func.vmap``, ``grad``, ``vjp``, ``jacrev`` (and ``functional_call``) with the
+    analytical backward; forward mode (``jacfwd``, ``jvp``) and forward over reverse
+    (``torch.func.hessian``) differentiate the plain forward (learnable parameters or not).
     """
 
-    def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
+    def __init__(self, model: Model | ModelModule, *, gravity=GRAVITY, coords: str = "tangent",
                  analytical_grad: bool = True, return_wrenches: bool = False):
         super().__init__()
         self.robot = _robot(model)
@@ -445,7 +449,7 @@ class TorqueJacobian(nn.Module):
     (Pinocchio's ``computeRNEADerivatives``).
     """
 
-    def __init__(self, model: Model | ModelModule, coords: str = "tangent",
+    def __init__(self, model: Model | ModelModule, *, coords: str = "tangent",
                  rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY):
         super().__init__()
         self.robot = _robot(model)

@@ -5,7 +5,7 @@ and its frame is the joint frame.  Its pose relative to its parent link is
 
     A_i^{p(i)} = A(p_off,i, R_off,i) exp([(K_i q_i) .])
 
-(the fixed offset first, then the joint motion: ERRATA, "Joint-offset ordering"; this is
+(the fixed offset first, then the joint motion: docs/equations.md sec. 3.1; this is
 Pinocchio's ``jointPlacement * jMi(q)``).  Fixed joints are merged into their moving ancestor
 at load time; the merged link names stay available as named frames.
 
@@ -308,6 +308,13 @@ class Model:
     def has_free_root(self) -> bool:
         return JointType.FREE in self.joint_types
 
+    @property
+    def param_batch(self) -> torch.Size:
+        """``*Bm``: the leading batch dims of the parameters, broadcast together (each
+        parameter may carry its own, see the module docstring)."""
+        return torch.broadcast_shapes(*(t.shape[:t.dim() - _PARAM_DIMS[n]]
+                                        for n, t in self.parameters().items()))
+
     def M(self) -> Tensor:
         """Spatial inertia of every link (eq. 11), (*Bm, L, 6, 6), local frames."""
         return inertia_matrix(self.mass, self.com, self.inertia)
@@ -350,13 +357,24 @@ class Model:
             return self.joint_names.index(name)
         except ValueError:
             raise KeyError(f"joint name {name!r} is not a moving joint of {self.name!r}; "
-                           f"known: {list(self.joint_names)}") from None
+                           f"known: {list(self.joint_names)}{self._frame_hint(name)}") from None
 
     def link_index(self, name: str) -> int:
         """Index of the link named ``name`` (a moving joint's child link or joint name)."""
         if name in self.link_names:
             return self.link_names.index(name)
-        return self.joint_index(name)
+        if name in self.joint_names:
+            return self.joint_names.index(name)
+        raise KeyError(f"{name!r} is not a link or moving-joint name of {self.name!r}; links: "
+                       f"{list(self.link_names)}{self._frame_hint(name)}")
+
+    def _frame_hint(self, name: str) -> str:
+        """For a lookup error: where the frame ``name`` is, if the model has one."""
+        if not isinstance(name, str) or name not in self.frames:
+            return ""
+        link = self.frames[name].link
+        on = "the world" if link < 0 else f"link {self.link_names[link]!r}"
+        return f" ({name!r} is a frame on {on}: see frame_motion)"
 
     def joint_dofs(self, joint: int | str) -> range:
         """Range of v (and q) indices of one joint: its name or its index in model order
@@ -389,6 +407,13 @@ class Model:
         # the structure tables depend on names, parents, types and axes only: share them
         new = copy.copy(self)
         new.__dict__.update(params)
+        try:
+            _ = new.param_batch
+        except RuntimeError:
+            shapes = {n: tuple(t.shape[:t.dim() - _PARAM_DIMS[n]])
+                      for n, t in new.parameters().items()}
+            raise ValueError(f"Model.replace: the parameters' batch shapes do not broadcast: "
+                             f"{shapes}") from None
         return new
 
     def rebuilt(self, **params: Tensor) -> Model:

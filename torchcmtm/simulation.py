@@ -39,6 +39,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from ._batching import forward_ad_active
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
@@ -175,7 +176,9 @@ def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
             rows = _jet_inverse(model, q) @ Tinv.index_select(-2, jet.dofs)
             Tinv = Tinv.index_copy(-2, jet.dofs, rows)
             out = _with_columns(psidot, jet.dofs, jet.qddot)
-    der = ForwardDynamicsDerivatives(out, -Tinv @ jac.dq, -Tinv @ jac.dqd, Tinv)
+    # M depends on q alone: its batch may lack the dims that gravity or f_ext add
+    der = ForwardDynamicsDerivatives(out, -Tinv @ jac.dq, -Tinv @ jac.dqd,
+                                     Tinv.expand(out.shape[:-1] + Tinv.shape[-2:]))
     return der, qd, psidot
 
 
@@ -233,10 +236,14 @@ class ForwardDynamicsFunction(torch.autograd.Function):
     ``g^T (d psidot / d theta) J(q)`` (the rotation-vector input varies ``d theta = J dq``);
     with ``coords="q"`` inputs are ``(q, qdot, tau)``, the output is ``qddot`` and the
     Jacobians of :func:`forward_dynamics_derivatives` are used as they are.  The gradients
-    of gravity, f_ext and the model parameters follow from the implicit function theorem:
-    with ``lambda = g^T T_qddot^{-1}`` (= the tau gradient), they are the vector-Jacobian
-    product of ``-lambda`` with the inverse dynamics at the solution (``torch.func.vjp``).
-    The backward consists of differentiable operations (double backward works).
+    of gravity and f_ext follow from the implicit function theorem: with ``lambda = g^T
+    T_qddot^{-1}`` (= the tau gradient), they are the vector-Jacobian product of ``-lambda``
+    with the inverse dynamics at the solution (``torch.func.vjp``).  The model parameters'
+    gradients are a ``torch.func.vjp`` of the forward itself (plain autograd, one extra
+    forward/backward pass): the theorem needs ``d tau / d qdd`` to be the mass matrix that
+    the forward solves with, which holds only for symmetric inertias and rotation ``R_off``,
+    and a learnable parameter also varies off that set.  The backward consists of
+    differentiable operations (double backward works).
     """
 
     generate_vmap_rule = True
@@ -268,19 +275,26 @@ class ForwardDynamicsFunction(torch.autograd.Function):
                (g @ der.dqd).squeeze(-2).sum_to_size(qd.shape) if need[1] else None,
                lam.sum_to_size(tau.shape) if need[2] else None]
         others = [gravity, f_ext, *params]
-        wanted = [k for k in range(len(others)) if need[3 + k]]
         rest = [None] * len(others)
-        if wanted:
+
+        def pull(wanted, outputs, cotangent):
+            """``cotangent^T d outputs(others) / d others[k]`` into ``rest[k]``, k in wanted."""
             def fn(*xs):
                 o = list(others)
                 for k, x in zip(wanted, xs):
                     o[k] = x
-                return inverse_dynamics(_with_params(model, o[2:]), q, psi, psidot, o[0],
-                                        o[1]).tau
+                return outputs(_with_params(model, o[2:]), o[0], o[1])
 
             _, pullback = torch.func.vjp(fn, *(others[k] for k in wanted))
-            for k, gk in zip(wanted, pullback(-lam)):
+            for k, gk in zip(wanted, pullback(cotangent)):
                 rest[k] = gk
+
+        loads = [k for k in (0, 1) if need[3 + k]]            # gravity, f_ext: not in M
+        if loads:
+            pull(loads, lambda m, gr, fe: inverse_dynamics(m, q, psi, psidot, gr, fe).tau, -lam)
+        wanted = [k for k in range(2, len(others)) if need[3 + k]]
+        if wanted:
+            pull(wanted, lambda m, gr, fe: _layer_output(m, coords, q, qd, tau, gr, fe), grad)
         return (None, None, *out, *rest)
 
 
@@ -295,9 +309,10 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
         coords: ``"tangent"``: returns ``psidot``; ``"q"``: returns ``qddot``, the second
             time derivative of q.
         analytical_grad: backward by :class:`ForwardDynamicsFunction` (applied only where
-            a reverse-mode backward may follow; otherwise the plain forward runs, which
-            forward-mode AD differentiates); False: plain autograd through the recursion
-            and the Cholesky solve (also forward over reverse).
+            a reverse-mode backward may follow and no forward-mode AD is active; otherwise
+            the plain forward runs: forward mode (``jvp``, ``jacfwd``) and forward over
+            reverse (``hessian``) differentiate it by plain autograd); False: plain autograd
+            through the recursion and the Cholesky solve everywhere.
 
     Returns:
         (*B, nv), with the same gradients w.r.t. every tensor input for either backward.
@@ -307,10 +322,12 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     tau = _as_tau(model, tau, batch)
     gravity = _gravity_tensor(model, gravity)
     check_flag("analytical_grad", analytical_grad)
-    # the Function only where a reverse-mode backward may follow, as inverse_dynamics_ad:
-    # otherwise the plain forward (the Function's values), which torch.compile traces as one
-    # graph and forward mode (jacfwd, jvp) differentiates
-    if not analytical_grad or not _needs_grad(model, q, qd, tau, gravity, f_ext):
+    # the Function only where a reverse-mode backward may follow and no forward mode is
+    # active, as inverse_dynamics_ad: otherwise the plain forward (the Function's values),
+    # which torch.compile traces as one graph and forward mode (jacfwd, jvp, hessian)
+    # differentiates
+    if not analytical_grad or forward_ad_active() \
+            or not _needs_grad(model, q, qd, tau, gravity, f_ext):
         return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
     _check_axis_constant(model)
     return ForwardDynamicsFunction.apply(model, coords, q, qd, tau, gravity, f_ext,
@@ -326,12 +343,12 @@ class ForwardDynamics(nn.Module):
         gravity: (3,) world gravity, kept as the buffer ``gravity``; None for none.
         coords, analytical_grad: as :func:`forward_dynamics_ad`.
 
-    Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``)
-    uses the analytical derivatives; forward over reverse (``hessian``) needs
-    ``analytical_grad=False``.
+    Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``/
+    ``jacrev``) uses the analytical derivatives; forward mode (``jacfwd``, ``jvp``) and
+    forward over reverse (``hessian``) differentiate the plain forward.
     """
 
-    def __init__(self, model: Model | ModelModule, gravity=GRAVITY, coords: str = "tangent",
+    def __init__(self, model: Model | ModelModule, *, gravity=GRAVITY, coords: str = "tangent",
                  analytical_grad: bool = True):
         super().__init__()
         _check_coords(coords)

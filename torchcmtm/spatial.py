@@ -3,7 +3,7 @@
 Conventions (shared by the whole library):
 
 * spatial vectors are ``[linear; angular]`` and expressed in a local frame: a twist is
-  ``v = [v; w]`` (eq. 7), a wrench is ``f = [f; n]`` (eq. 12, with the ERRATA's R^T);
+  ``v = [v; w]`` (eq. 7), a wrench is ``f = [f; n]`` (eq. 12 with R^T, docs/equations.md sec. 1);
 * a pose is stored as ``(R, p)``: ``R (*, 3, 3)`` and ``p (*, 3)`` of a frame in its parent
   frame; the 6x6 matrix of eq. 6 is only built where a caller needs it (:func:`A_matrix`);
 * every function broadcasts over leading batch dimensions ``*``.
@@ -22,9 +22,9 @@ Notation table (code name -> symbol -> equation):
 ``motion_cross``    [v .]                  (8)
 ``force_cross``     [f .]                  (16)
 ``inertia_matrix``  M                      (11)
-``D_matrix``        D = -([Mv .] + [v .]^T M)   (15, corrected in ERRATA)
+``D_matrix``        D = -([Mv .] + [v .]^T M)   (15, corrected: docs/equations.md sec. 1)
 ``so3_exp``         exp([q x])             Rodrigues
-``so3_right_jacobian``  J_r(q)             ERRATA sec. 6
+``so3_right_jacobian``  J_r(q)             docs/equations.md sec. 6
 ==================  =====================  ========
 """
 
@@ -158,7 +158,7 @@ def force_cross(f: Tensor) -> Tensor:
     """Force operator ``[f .] = [[O, [f x]], [[f x], [n x]]]`` of eq. (16).
 
     f: (*, 6) -> (*, 6, 6).  It satisfies ``[v .]^T f = +[f .] v`` (the identity of eq. 16 as
-    corrected in ERRATA sec. 1).
+    corrected in docs/equations.md sec. 1).
     """
     return (f @ _constant("_FORCE", f)).unflatten(-1, (6, 6))
 
@@ -224,7 +224,7 @@ def inertia_matrix_from_params(m: Tensor, h: Tensor, Ibar: Tensor) -> Tensor:
 
 
 def D_matrix(M: Tensor, v: Tensor) -> Tensor:
-    """``D = -([(M v) .] + [v .]^T M)`` (eq. 15 as corrected in ERRATA sec. 1).
+    """``D = -([(M v) .] + [v .]^T M)`` (eq. 15 as corrected in docs/equations.md sec. 1).
 
     With it the variation of the rigid-body equation (13) is ``df = M dvd + D dv`` (eq. 14,
     corrected).  ``[(M v) .]`` is the *force* operator of eq. (16).  M: (*, 6, 6), v: (*, 6)
@@ -404,7 +404,7 @@ def so3_exp(q: Tensor) -> Tensor:
 
 
 def so3_right_jacobian(q: Tensor) -> Tensor:
-    """Right Jacobian ``J_r(q) = E - a [q x] + b [q x]^2`` (ERRATA sec. 6).
+    """Right Jacobian ``J_r(q) = E - a [q x] + b [q x]^2`` (docs/equations.md sec. 6).
 
     ``exp([(q + dq) x]) = exp([q x]) exp([(J_r dq) x]) + O(dq^2)``, so the body angular
     velocity of R(t) = exp([q(t) x]) is ``psi = J_r(q) qdot``.  q: (*, 3) -> (*, 3, 3).
@@ -443,7 +443,7 @@ def so3_right_jacobian_jet(
     """``(J_r, dJ_r/dt, d^2J_r/dt^2)`` along q(t) with q(0)=q, q'(0)=qd, q''(0)=qdd.
 
     Equals ``jacfwd`` twice in t of ``so3_right_jacobian(q + qd t + qdd t^2 / 2)`` at t = 0
-    (ERRATA sec. 6: J_r-dot and J_r-double-dot of the jet map).  q, qd, qdd: (*, 3);
+    (docs/equations.md sec. 6: J_r-dot and J_r-double-dot of the jet map).  q, qd, qdd: (*, 3);
     pass ``qd=None`` for J_r alone and ``qdd=None`` for ``(J_r, dJ_r/dt)``.  Returns
     (*, 3, 3) tensors (None where not requested).
     """

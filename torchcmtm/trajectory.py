@@ -216,6 +216,7 @@ class BSplineTrajectory(nn.Module):
         self,
         n_basis: int,
         dim: int,
+        *,
         t0: float = 0.0,
         spacing: float = 0.1,
         degree: int = 4,
@@ -261,6 +262,7 @@ class BSplineTrajectory(nn.Module):
         cls,
         n_basis: int,
         dim: int,
+        *,
         t0: float = 0.0,
         spacing: float = 0.1,
         degree: int = 4,
@@ -274,7 +276,8 @@ class BSplineTrajectory(nn.Module):
         _t0, t_end = bspline_support(n_basis, degree, t0, spacing)
         rest = [(tc, order, 0.0) for tc in (_t0, t_end) for order in (1, 2)]
         extra = list(kwargs.pop("constraints", ()))
-        return cls(n_basis, dim, t0, spacing, degree, constraints=rest + extra, **kwargs)
+        return cls(n_basis, dim, t0=t0, spacing=spacing, degree=degree,
+                   constraints=rest + extra, **kwargs)
 
     # ----------------------------------------------------------------------------- set-up
     def _constraint_system(self, constraints: Sequence[Constraint]) -> tuple[Tensor, Tensor]:

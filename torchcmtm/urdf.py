@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 from lxml import etree
+from pytorch_kinematics.urdf_parser_py import xml_reflection as _xml_reflection
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
+from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _xml_core
 from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
 
 from ._checks import check_flag
@@ -161,12 +163,31 @@ def _parse_xml(data: bytes) -> etree._Element:
     return root
 
 
+# notes of pytorch-kinematics' URDF object model on elements this library does not read
+# (transmissions, Gazebo tags, joint dynamics, materials): not printed
+_IGNORED_NOTES = ("Unknown tag", "Unknown attribute", "Material has neither")
+
+
 def _build_robot(root: etree._Element) -> Any:
-    """Read the parsed document with pytorch-kinematics' URDF object model."""
+    """Read the parsed document with pytorch-kinematics' URDF object model.
+
+    Its notes (written to stderr by default) are collected instead: those on elements the
+    library does not read are dropped, the others (e.g. a scalar element given twice)
+    become one :class:`UserWarning`.  Not thread-safe (the note hook is module-global).
+    """
+    notes: list[str] = []
+    hooks = (_xml_core.on_error, _xml_reflection.on_error)
+    _xml_core.on_error = _xml_reflection.on_error = notes.append
     try:
-        return URDF.from_xml(root, Path(URDF.XML_REFL.tag, tree=etree.ElementTree(root)))
+        robot = URDF.from_xml(root, Path(URDF.XML_REFL.tag, tree=etree.ElementTree(root)))
     except Exception as e:  # its reflection layer raises bare Exception/AssertionError subclasses
         raise URDFError(f"invalid URDF: {e}") from e
+    finally:
+        _xml_core.on_error, _xml_reflection.on_error = hooks
+    kept = [n for n in notes if not n.startswith(_IGNORED_NOTES)]
+    if kept:
+        warnings.warn("URDF parser notes: " + "; ".join(kept), UserWarning, stacklevel=3)
+    return robot
 
 
 def _floats(values: Any, what: str) -> tuple[float, ...]:
