@@ -201,6 +201,19 @@ def adam_status() -> str | None:
     return None
 
 
+COMPILED = ("compiled", "compiled_default", "compiled_cpp_wrapper")
+
+
+def compile_options(method: str, device) -> dict | None:
+    """Inductor options of a compiled method: ``torchcmtm.compile_options`` (``compiled``),
+    inductor's defaults (``compiled_default``), or the library's with inductor's C++
+    wrapper, which cuts the fixed cost per call (``compiled_cpp_wrapper``)."""
+    if method == "compiled_default":
+        return None
+    options = torchcmtm.compile_options(device)
+    return {**options, "cpp_wrapper": True} if method == "compiled_cpp_wrapper" else options
+
+
 def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
                   chunk: int = 256, robot: str | None = None):
     """A zero-argument callable running one method on the whole batch (``compiled``: in
@@ -209,12 +222,11 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
         return functools.partial(torchcmtm.inverse_dynamics, model, q, qd, qdd)
-    if method in ("compiled", "compiled_default"):   # per chunk: dynamo would unroll a loop
+    if method in COMPILED:                            # per chunk: dynamo would unroll a loop
         fn = compiled_cache.setdefault((id(model), method), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),
-            dynamic=False,
-            options=torchcmtm.compile_options(q.device) if method == "compiled" else None))
+            dynamic=False, options=compile_options(method, q.device)))
         n = q.shape[0]
         chunk = n if q.device.type != "cpu" else min(n, chunk)
         if n % chunk:
