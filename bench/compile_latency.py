@@ -83,7 +83,7 @@ def plot(rows: list[dict], path) -> None:
     import matplotlib.pyplot as plt
 
     robots = list(dict.fromkeys(r["robot"] for r in rows))
-    fig, ax = plt.subplots(figsize=(7.5, 4.0))
+    fig, ax = plt.subplots(figsize=(7.5, 4.4))
     width = 0.8 / len(METHODS)
     for i, m in enumerate(METHODS):
         ys = [next(r["per_call_s"] * 1e6 for r in rows if r["robot"] == rb and r["method"] == m)
@@ -94,7 +94,7 @@ def plot(rows: list[dict], path) -> None:
     ax.set_ylabel("time per call [us] (median)")
     ax.set_title(f"torque Jacobian, batch {rows[0]['batch']}, float64")
     ax.grid(True, axis="y", which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, ncol=len(METHODS), loc="upper center", bbox_to_anchor=(0.5, -0.08))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
