@@ -81,10 +81,13 @@ def test_compiled_cross_products_equal_the_operators(name):
     assert rel_err(compiled(a, b), want) < 1e-15
 
 
-@pytest.mark.parametrize("options", [None, tc.compile_options("cpu")], ids=["default", "cpu"])
+@pytest.mark.parametrize("options", [None, tc.compile_options("cpu"),
+                                     {**tc.compile_options("cpu"), "cpp_wrapper": True}],
+                         ids=["default", "cpu", "cpu_cpp_wrapper"])
 def test_inductor_code_equals_eager(problem, options):
-    """Inductor's generated C++ (its default options, and ``compile_options("cpu")``) gives
-    the eager torque Jacobian."""
+    """Inductor's generated C++ (its default options, ``compile_options("cpu")``, and those
+    with the C++ wrapper README recommends for single states) gives the eager torque
+    Jacobian."""
     model, (q, qd, qdd, _) = problem
     torch._dynamo.reset()
     fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True, options=options)

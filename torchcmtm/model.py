@@ -6,8 +6,10 @@ and its frame is the joint frame.  Its pose relative to its parent link is
     A_i^{p(i)} = A(p_off,i, R_off,i) exp([(K_i q_i) .])
 
 (the fixed offset first, then the joint motion: docs/equations.md sec. 3.1; this is
-Pinocchio's ``jointPlacement * jMi(q)``).  Fixed joints are merged into their moving ancestor
-at load time; the merged link names stay available as named frames.
+Pinocchio's ``jointPlacement * jMi(q)``); for a free joint the motion is ``A(p, exp([r x]))``
+of its position ``p`` and rotation vector ``r``, not an SE(3) exponential.  Fixed joints
+are merged into their moving ancestor at load time; the merged link names stay available as
+named frames.
 
 Joint types and their coordinates (q layout equals v layout, ``nq == nv``):
 
