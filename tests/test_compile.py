@@ -51,6 +51,32 @@ def test_compiles_to_one_graph_equal_to_eager(problem, name):
         assert rel_err(got, want) < 1e-13
 
 
+def test_compiled_torque_jacobian_off_symmetric_inertias(problem):
+    """A learnable inertia may leave the symmetric matrices after an optimiser step (its
+    gradient has an antisymmetric part): the compiled Jacobian and its inertia gradient
+    still equal eager's (the compiled row factors once used ``M a`` for ``M^T a``)."""
+    model, (q, qd, qdd, _) = problem
+    g = torch.Generator().manual_seed(5)
+    inertia = model.inertia + 0.01 * torch.randn(model.inertia.shape, dtype=torch.float64,
+                                                 generator=g)
+    W = torch.randn(3, *q.shape, model.nv, dtype=torch.float64, generator=g)
+
+    def loss(I):
+        jac = tc.torque_jacobian(model.replace(inertia=I), q, qd, qdd, chunk_size=None)
+        return sum((j * w).sum() for j, w in zip(jac, W))
+
+    def value_and_grad(f):
+        I = inertia.clone().requires_grad_(True)
+        y = f(I)
+        return y.detach(), torch.autograd.grad(y, I)[0]
+
+    torch._dynamo.reset()
+    compiled = torch.compile(loss, backend="aot_eager", fullgraph=True)
+    (y, dI), (y_ref, dI_ref) = value_and_grad(compiled), value_and_grad(loss)
+    assert rel_err(y, y_ref) < 1e-13 and rel_err(dI, dI_ref) < 1e-13
+    assert (dI_ref - dI_ref.mT).abs().max() > 1e-3 * dI_ref.abs().max()   # off symmetric
+
+
 def test_compiled_motion_cross_product_equals_the_operator():
     """The cross-product form that ``matmul_motion_cross`` takes under compile is X @ [v .]."""
     from torchcmtm.spatial import matmul_motion_cross, motion_cross
