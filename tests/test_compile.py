@@ -107,16 +107,26 @@ def test_compiled_cross_products_equal_the_operators(name):
     assert rel_err(compiled(a, b), want) < 1e-15
 
 
-@pytest.mark.parametrize("options", [None, tc.compile_options("cpu"),
-                                     {**tc.compile_options("cpu"), "cpp_wrapper": True}],
-                         ids=["default", "cpu", "cpu_cpp_wrapper"])
+@pytest.mark.parametrize("options", [None, tc.compile_options("cpu")], ids=["default", "cpu"])
 def test_inductor_code_equals_eager(problem, options):
-    """Inductor's generated C++ (its default options, ``compile_options("cpu")``, and those
-    with the C++ wrapper README recommends for single states) gives the eager torque
-    Jacobian."""
+    """Inductor's generated C++ (its default options, and ``compile_options("cpu")``) gives
+    the eager torque Jacobian."""
     model, (q, qd, qdd, _) = problem
     torch._dynamo.reset()
     fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True, options=options)
+    for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
+            model, q, qd, qdd, None), strict=True):
+        assert rel_err(got, want) < 1e-13
+
+
+def test_inductor_cpp_wrapper_equals_eager():
+    """With inductor's C++ wrapper, which README recommends for single states, the compiled
+    torque Jacobian of one state equals eager (one tree: this compiles slowly)."""
+    model = tree("floating_branched", seed=3)[0]
+    q, qd, qdd = random_state(model, seed=6, batch=(1,))
+    torch._dynamo.reset()
+    fn = torch.compile(CASES["torque_jacobian"], dynamic=False, fullgraph=True,
+                       options={**tc.compile_options("cpu"), "cpp_wrapper": True})
     for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
             model, q, qd, qdd, None), strict=True):
         assert rel_err(got, want) < 1e-13
