@@ -52,9 +52,10 @@ def test_compiles_to_one_graph_equal_to_eager(problem, name):
 
 
 def test_compiled_torque_jacobian_off_symmetric_inertias(problem):
-    """A learnable inertia may leave the symmetric matrices after an optimiser step (its
-    gradient has an antisymmetric part): the compiled Jacobian and its inertia gradient
-    still equal eager's (the compiled row factors once used ``M a`` for ``M^T a``)."""
+    """A learnable inertia leaves the symmetric matrices after an optimiser step; its
+    symmetric part is what the model uses (``Model.inertia_symmetric``), compiled as in
+    eager: equal Jacobians, equal to the symmetrised model's, and equal, symmetric inertia
+    gradients (the compiled row factors use ``M a`` for ``M^T a``, which needs this)."""
     model, (q, qd, qdd, _) = problem
     g = torch.Generator().manual_seed(5)
     inertia = model.inertia + 0.01 * torch.randn(model.inertia.shape, dtype=torch.float64,
@@ -74,7 +75,8 @@ def test_compiled_torque_jacobian_off_symmetric_inertias(problem):
     compiled = torch.compile(loss, backend="aot_eager", fullgraph=True)
     (y, dI), (y_ref, dI_ref) = value_and_grad(compiled), value_and_grad(loss)
     assert rel_err(y, y_ref) < 1e-13 and rel_err(dI, dI_ref) < 1e-13
-    assert (dI_ref - dI_ref.mT).abs().max() > 1e-3 * dI_ref.abs().max()   # off symmetric
+    assert rel_err(y_ref, loss(0.5 * (inertia + inertia.mT))) < 1e-14
+    assert rel_err(dI_ref, dI_ref.mT) < 1e-15
 
 
 def test_compiled_motion_cross_product_equals_the_operator():

@@ -253,6 +253,43 @@ def test_vmap_and_jacrev(coords):
     assert H.abs().max() > 0.1 and rel(H, H_ref) < 1e-12
 
 
+@pytest.mark.parametrize("coords", ["tangent", "q"])
+def test_analytical_gradients_off_symmetric_inertias(coords):
+    """Where a learnable inertia goes after a gradient step (off the symmetric matrices, the
+    model using its symmetric part): the analytical state and inertia gradients of
+    inverse and forward dynamics equal plain autograd's, and the inertia's is symmetric."""
+    q, qd, qdd = state(TREE, (2,), seed=31)
+    g = torch.Generator().manual_seed(32)
+    inertia = TREE.inertia + 0.01 * torch.randn(TREE.inertia.shape, generator=g, dtype=F64)
+    w = torch.randn(2, TREE.nv, generator=g, dtype=F64)
+    for fn in (tc.inverse_dynamics_ad, tc.forward_dynamics_ad):
+        grads = []
+        for analytical in (True, False):
+            xs = [x.clone().requires_grad_(True) for x in (q, qd, qdd, inertia)]
+            y = fn(TREE.replace(inertia=xs[3]), *xs[:3], coords=coords,
+                   analytical_grad=analytical)
+            grads.append(torch.autograd.grad((w * y).sum(), xs))
+        for a, b in zip(*grads):
+            assert rel(a, b) < 1e-12, fn.__name__
+        assert rel(grads[0][3], grads[0][3].mT) < 1e-15
+
+
+def test_forward_mode_around_torch_compile_with_learnable_parameters():
+    """A compiled layer whose model parameters require grad, called with dual numbers
+    (dynamo's ``eager`` backend: AOT autograd's own compiled Function, under inductor or
+    ``aot_eager``, has no jvp when an input requires grad, with either backward)."""
+    q, qd, qdd = state(TREE, (), seed=33)
+    t = torch.randn(q.shape, generator=torch.Generator().manual_seed(34), dtype=F64)
+    layer = InverseDynamics(ModelModule(TREE, learnable=("mass",)))
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda x: layer(x, qd, qdd), backend="eager")
+    with fwAD.dual_level():
+        got = fwAD.unpack_dual(compiled(fwAD.make_dual(q, t))).tangent
+    with fwAD.dual_level():
+        want = fwAD.unpack_dual(layer(fwAD.make_dual(q, t), qd, qdd)).tangent
+    assert want.abs().max() > 0 and rel(got, want) < 1e-13
+
+
 def test_forward_mode_with_learnable_parameters():
     """jacfwd, jvp and forward_ad dual numbers through layers whose model parameters require
     grad (so that the analytical backward's Function would apply) equal plain autograd."""

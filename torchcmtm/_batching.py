@@ -57,15 +57,15 @@ def under_func_transform() -> bool:
 def forward_ad_active() -> bool:
     """Whether forward-mode AD may differentiate the call: inside ``torch.func.jvp`` /
     ``jacfwd`` / ``hessian`` (at any level of the transform stack) or a
-    ``torch.autograd.forward_ad.dual_level``.  False while ``torch.compile`` traces (dynamo
-    cannot inspect the transform stack)."""
+    ``torch.autograd.forward_ad.dual_level``.  While ``torch.compile`` traces, only the dual
+    level is read (dynamo cannot inspect the transform stack)."""
     from torch._functorch.pyfunctorch import retrieve_all_functorch_interpreters
     from torch.autograd import forward_ad
 
-    if torch.compiler.is_compiling():
-        return False
     if getattr(forward_ad, "_current_level", -1) >= 0:
         return True
+    if torch.compiler.is_compiling():
+        return False
     jvp = torch._C._functorch.TransformType.Jvp
     return any(i.key() == jvp for i in retrieve_all_functorch_interpreters())
 

@@ -271,8 +271,8 @@ def _force_products(a: Tensor, C: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
 
     Eager: ``H^`` from :func:`_force_blocks` and batched products.  Under ``torch.compile``
     the products are written with the structure of ``H = [G_r, 2 M]`` (:func:`_link_quantities`)
-    instead, about a tenth of the flops and no ``H`` in memory: ``a^T M = (M^T a)^T`` (``M^T``
-    is the inertia of ``Ibar^T``: a learnable ``Ibar`` may leave the symmetric ones),
+    instead, about a tenth of the flops and no ``H`` in memory: ``a^T M = (M a)^T`` (``M`` is
+    symmetric: :meth:`~torchcmtm.Model.inertia_symmetric`),
     ``a^T G_r = [2 mu_lin x a_lin + mu_ang x a_ang - (T + T^T) a_ang + 2 tr(T) a_ang]^T`` and,
     for a column ``c = [c_r; c_m]`` (3 + 6) of ``C``, ``H c = [-2 mu_lin x c_r; -mu_ang x c_r -
     (T + T^T) c_r + 2 tr(T) c_r] + 2 M c_m``.
@@ -286,7 +286,7 @@ def _force_products(a: Tensor, C: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     trT = T[..., 0, 0] + T[..., 1, 1] + T[..., 2, 2]
     a_l, a_a = a[..., :3], a[..., 3:]
     ell = torch.cat((2 * cross(mu_l, a_l) + cross(mu_a, a_a) - rot(S, a_a)
-                     + 2 * trT[..., None] * a_a, 2 * inertia_apply(m, h, Ibar.mT, a)), dim=-1)
+                     + 2 * trT[..., None] * a_a, 2 * inertia_apply(m, h, Ibar, a)), dim=-1)
     cols = C.mT                                                     # (*B, nv, 3, 9)
     c_r, c_m = cols[..., :3], cols[..., 3:]
     lin = -2 * cross(mu_l[..., None, :], c_r)

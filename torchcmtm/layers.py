@@ -390,7 +390,12 @@ class InverseDynamics(nn.Module):
     ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
     ``torch.func.vmap``, ``grad``, ``vjp``, ``jacrev`` (and ``functional_call``) with the
     analytical backward; forward mode (``jacfwd``, ``jvp``) and forward over reverse
-    (``torch.func.hessian``) differentiate the plain forward (learnable parameters or not).
+    (``torch.func.hessian``) differentiate the plain forward (learnable parameters or not;
+    around ``torch.compile`` with parameters that require grad only with dynamo's
+    ``backend="eager"``: AOT autograd's compiled Function has no jvp).  The analytical
+    backward assumes rotation ``R_off`` (a learnable one leaves SO(3) after a step, see
+    :class:`ModelModule`; there its state gradients differ from autograd's:
+    ``analytical_grad=False``, or parametrise the rotation).
     """
 
     def __init__(self, model: Model | ModelModule, *, gravity=GRAVITY, coords: str = "tangent",

@@ -214,7 +214,8 @@ class Model:
         axis: (L, 3) unit axis of revolute/prismatic joints (zero for the others).
         R_off (*Bm, L, 3, 3), p_off (*Bm, L, 3): fixed joint placements in the parent frame.
         mass (*Bm, L), com (*Bm, L, 3), inertia (*Bm, L, 3, 3): link inertia, the inertia
-            tensor about the centre of mass in link axes.
+            tensor about the centre of mass in link axes (its symmetric part is used,
+            :meth:`inertia_symmetric`).
         frames: dict name -> :class:`Frame`.
         q_lower, q_upper, v_limit, tau_limit: (nv,) limits (+-inf where unknown).
         nq, nv: sizes of q and v (equal here).
@@ -317,13 +318,21 @@ class Model:
         return torch.broadcast_shapes(*(t.shape[:t.dim() - _PARAM_DIMS[n]]
                                         for n, t in self.parameters().items()))
 
+    def inertia_symmetric(self) -> Tensor:
+        """``(inertia + inertia^T) / 2`` (*Bm, L, 3, 3): the part of ``inertia`` that every
+        computation uses.  A learnable inertia leaves the symmetric matrices after a
+        gradient step (its plain gradient has an antisymmetric part); the analytical
+        derivatives hold for symmetric ones.  Exact for a symmetric ``inertia``."""
+        return 0.5 * (self.inertia + self.inertia.mT)
+
     def M(self) -> Tensor:
         """Spatial inertia of every link (eq. 11), (*Bm, L, 6, 6), local frames."""
-        return inertia_matrix(self.mass, self.com, self.inertia)
+        return inertia_matrix(self.mass, self.com, self.inertia_symmetric())
 
     def inertia_params(self) -> tuple[Tensor, Tensor, Tensor]:
-        """Link inertias about the link origins, ``(m, m c, Ibar)`` (*Bm, L, ...), local."""
-        m, h, Ibar = inertia_params(self.mass, self.com, self.inertia)
+        """Link inertias about the link origins, ``(m, m c, Ibar)`` (*Bm, L, ...), local
+        (of :meth:`inertia_symmetric`)."""
+        m, h, Ibar = inertia_params(self.mass, self.com, self.inertia_symmetric())
         if not torch.compiler.is_compiling():
             return m, h, Ibar
         # under torch.compile one packed tensor: computed once per call, not inside every

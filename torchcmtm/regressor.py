@@ -86,7 +86,7 @@ def inertial_parameters(model: Model) -> Tensor:
     check_model(model)
     m, c = model.mass, model.com
     C = skew(c)
-    I = model.inertia + m[..., None, None] * (C.mT @ C)
+    I = model.inertia_symmetric() + m[..., None, None] * (C.mT @ C)
     six = torch.stack((I[..., 0, 0], I[..., 0, 1], I[..., 1, 1], I[..., 0, 2], I[..., 1, 2],
                        I[..., 2, 2]), dim=-1)
     return torch.cat((m[..., None], m[..., None] * c, six), dim=-1).flatten(-2)

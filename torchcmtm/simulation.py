@@ -345,7 +345,9 @@ class ForwardDynamics(nn.Module):
 
     Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``/
     ``jacrev``) uses the analytical derivatives; forward mode (``jacfwd``, ``jvp``) and
-    forward over reverse (``hessian``) differentiate the plain forward.
+    forward over reverse (``hessian``) differentiate the plain forward.  As for
+    :class:`~torchcmtm.layers.InverseDynamics`, the analytical backward assumes rotation
+    ``R_off``.
     """
 
     def __init__(self, model: Model | ModelModule, *, gravity=GRAVITY, coords: str = "tangent",
