@@ -345,6 +345,20 @@ def test_link_selection_equals_slices_of_the_full_jacobian(family):
             close(a, b[idx], 1e-15)
 
 
+def test_torque_jacobian_under_forward_ad_dual_numbers():
+    """Dual-number inputs (``torch.autograd.forward_ad``) take the autograd path, not the
+    ``out=`` one (which forward AD refuses): the tangent equals ``torch.func.jvp``'s."""
+    import torch.autograd.forward_ad as fwAD
+
+    _, _, model = rb.tree("floating_branched", seed=3)
+    q, qd, qdd = rb.random_state(model, 4, batch=(2,))
+    t = torch.randn(q.shape, generator=torch.Generator().manual_seed(5), dtype=F64)
+    with fwAD.dual_level():
+        got = fwAD.unpack_dual(torque_jacobian(model, fwAD.make_dual(q, t), qd, qdd).dqd).tangent
+    want = torch.func.jvp(lambda x: torque_jacobian(model, x, qd, qdd).dqd, (q,), (t,))[1]
+    assert want.abs().max() > 0.1 and rb.rel_err(got, want) < 1e-12
+
+
 def test_selection_errors():
     model = rb.torch_model("ur5")
     q = torch.zeros(6, dtype=F64)

@@ -46,7 +46,13 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._batching import check_chunk_size, default_chunk, in_chunks, under_func_transform
+from ._batching import (
+    check_chunk_size,
+    default_chunk,
+    forward_ad_active,
+    in_chunks,
+    under_func_transform,
+)
 from ._checks import as_state, as_vector, check_broadcast, constant_tensor, index_list
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_f_ext
@@ -640,10 +646,7 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         :class:`Jacobian`, each field ``(*B, n_links, 18, nv)``.
     """
     _check_coords(coords)
-    q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    state, g, _, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, None)
-    q, qd, qdd = state.values()
-    wm = world_motion(model, q, qd, qdd, g)
+    wm, (q, qd, qdd), _ = _world_motion_of(model, q, qd, qdd, gravity, None)
     sel = _link_selection(model, links)
     C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
     R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
@@ -676,10 +679,7 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     ``(*B, n_links, 6, nv)``.
     """
     _check_coords(coords)
-    q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    state, g, _, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, None)
-    q, qd, qdd = state.values()
-    wm = world_motion(model, q, qd, qdd, g)
+    wm, (q, qd, qdd), _ = _world_motion_of(model, q, qd, qdd, gravity, None)
     sel = _link_selection(model, links)
     H = _force_blocks(_link_quantities(model, wm.R, wm.p, wm.nu))
     blocks = _pair_blocks(model, sel, H, _flat_columns(_force_columns(model, wm)))
@@ -699,10 +699,7 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     each ``(*B, n_links, 6, nv)``, local link frames.
     """
     _check_coords(coords)
-    q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    state, g, f_ext, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext)
-    q, qd, qdd = state.values()
-    wm = world_motion(model, q, qd, qdd, g)
+    wm, (q, qd, qdd), f_ext = _world_motion_of(model, q, qd, qdd, gravity, f_ext)
     sel = _link_selection(model, links)
     C = _force_columns(model, wm)
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
@@ -736,6 +733,17 @@ def _state_inputs(model: Model, vectors: dict[str, Tensor], batch: torch.Size, g
     if f_ext is not None:
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
     return {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}, g, f_ext, batch
+
+
+def _world_motion_of(model: Model, q, qd, qdd, gravity, f_ext
+                     ) -> tuple[WorldMotion, tuple[Tensor, Tensor, Tensor], Tensor | None]:
+    """The checked state expanded to the full batch (:func:`_state_inputs`), its
+    :func:`~torchcmtm.kinematics.world_motion` and the checked ``f_ext``: the set-up of the
+    unchunked link Jacobians."""
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
+    state, g, f_ext, _ = _state_inputs(model, dict(q=q, qd=qd, qdd=qdd), batch, gravity, f_ext)
+    q, qd, qdd = state.values()
+    return world_motion(model, q, qd, qdd, g), (q, qd, qdd), f_ext
 
 
 def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravity, f_ext,
@@ -808,10 +816,17 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     return _split(out) if direct else out
 
 
-def _needs_grad(model: Model, *inputs) -> bool:
-    """Whether autograd would record a result computed from ``inputs`` and the model."""
+def _needs_reverse_grad(model: Model, *inputs) -> bool:
+    """Whether reverse-mode autograd would record a result computed from ``inputs`` and the
+    model: grad mode on and some tensor input or model parameter requires grad."""
     tensors = [x for x in inputs if isinstance(x, Tensor)] + list(model.parameters().values())
     return torch.is_grad_enabled() and any(x.requires_grad for x in tensors)
+
+
+def _needs_grad(model: Model, *inputs) -> bool:
+    """Whether autograd of either mode would record the result: :func:`_needs_reverse_grad`
+    or forward-mode AD active (:func:`~torchcmtm._batching.forward_ad_active`)."""
+    return _needs_reverse_grad(model, *inputs) or forward_ad_active()
 
 
 def _vjp_weights(u: Tensor, nu: Tensor, sigma: Tensor, delta: Tensor, z: Tensor) -> Tensor:

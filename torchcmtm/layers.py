@@ -28,7 +28,7 @@ from .jacobians import (
     COORDS,
     Jacobian,
     _JetGroup,
-    _needs_grad,
+    _needs_reverse_grad,
     _rate_jets,
     _theta_columns_to_q,
     _velocities,
@@ -352,18 +352,22 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     check_flag("analytical_grad", analytical_grad)
     q, qd, qdd = _broadcast_state(model, q, qd, qdd)
     gravity = _gravity_tensor(model, gravity)
-    # the Function only where a reverse-mode backward may follow (inside torch.func.grad, vjp
-    # and jacrev the inputs require grad) and no forward mode is active (the Function has no
-    # jvp); otherwise the plain forward, with the Function's values, which torch.compile
-    # traces as one graph (dynamo does not trace the Function when no input requires grad)
-    # and forward mode (jacfwd, jvp, hessian) differentiates
-    if not analytical_grad or forward_ad_active() \
-            or not _needs_grad(model, q, qd, qdd, gravity, f_ext):
+    if not _function_applies(analytical_grad, model, q, qd, qdd, gravity, f_ext):
         return _outputs(model, coords, return_wrenches, q, qd, qdd, gravity, f_ext)
     _check_axis_constant(model)
     out = InverseDynamicsFunction.apply(model, coords, bool(return_wrenches), q, qd, qdd,
                                         gravity, f_ext, *(getattr(model, n) for n in PARAMS))
     return out if return_wrenches else out[0]
+
+
+def _function_applies(analytical_grad: bool, model: Model, *inputs) -> bool:
+    """Whether a layer's analytical-backward Function is applied: asked for, a reverse-mode
+    backward may follow (inside ``torch.func.grad``, ``vjp`` and ``jacrev`` the inputs
+    require grad) and no forward mode is active (the Functions have no jvp).  Otherwise the
+    plain forward runs, with the Function's values, which ``torch.compile`` traces as one
+    graph (dynamo does not trace the Function when no input requires grad) and forward mode
+    (``jacfwd``, ``jvp``, ``hessian``) differentiates."""
+    return analytical_grad and not forward_ad_active() and _needs_reverse_grad(model, *inputs)
 
 
 def _check_axis_constant(model: Model) -> None:

@@ -39,13 +39,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._batching import forward_ad_active
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
 from .dynamics import GRAVITY, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
     _jet_inverse,
-    _needs_grad,
     _theta_columns_to_q,
     _with_columns,
     coordinate_jet,
@@ -57,6 +55,7 @@ from .layers import (
     PARAMS,
     ModelModule,
     _check_axis_constant,
+    _function_applies,
     _gravity_buffer,
     _gravity_tensor,
     _robot,
@@ -241,8 +240,8 @@ class ForwardDynamicsFunction(torch.autograd.Function):
     with the inverse dynamics at the solution (``torch.func.vjp``).  The model parameters'
     gradients are a ``torch.func.vjp`` of the forward itself (plain autograd, one extra
     forward/backward pass): the theorem needs ``d tau / d qdd`` to be the mass matrix that
-    the forward solves with, which holds only for symmetric inertias and rotation ``R_off``,
-    and a learnable parameter also varies off that set.  The backward consists of
+    the forward solves with, which holds only for rotation ``R_off``, and a learnable one
+    also varies off SO(3).  The backward consists of
     differentiable operations (double backward works).
     """
 
@@ -322,12 +321,7 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     tau = _as_tau(model, tau, batch)
     gravity = _gravity_tensor(model, gravity)
     check_flag("analytical_grad", analytical_grad)
-    # the Function only where a reverse-mode backward may follow and no forward mode is
-    # active, as inverse_dynamics_ad: otherwise the plain forward (the Function's values),
-    # which torch.compile traces as one graph and forward mode (jacfwd, jvp, hessian)
-    # differentiates
-    if not analytical_grad or forward_ad_active() \
-            or not _needs_grad(model, q, qd, tau, gravity, f_ext):
+    if not _function_applies(analytical_grad, model, q, qd, tau, gravity, f_ext):
         return _layer_output(model, coords, q, qd, tau, gravity, f_ext)
     _check_axis_constant(model)
     return ForwardDynamicsFunction.apply(model, coords, q, qd, tau, gravity, f_ext,
