@@ -171,6 +171,36 @@ def test_nan_propagates_by_default_and_raises_under_check_finite():
     assert torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any()
 
 
+def test_check_finite_covers_regressor_inputs_and_zero_total_mass():
+    from torchcmtm.regressor import inertia_from_parameters, link_regressor
+
+    v = torch.zeros(2, 6, dtype=torch_f64)
+    bad = v.clone()
+    bad[1, 3] = float("nan")
+    pi = torch.ones(10, dtype=torch_f64)
+    assert torch.isnan(link_regressor(bad, v)).any()
+    with tc.check_finite():
+        with pytest.raises(ValueError, match="v contains NaN or Inf"):
+            link_regressor(bad, v)
+        with pytest.raises(ValueError, match="vd contains NaN or Inf"):
+            link_regressor(v, bad)
+        with pytest.raises(ValueError, match="pi contains NaN or Inf"):
+            inertia_from_parameters(pi * float("inf"))
+    massless = tc.ModelBuilder("massless")
+    massless.add_root("base")
+    massless.add_joint("j", "base", "l", "revolute", axis=(0, 0, 1), p=(0.1, 0, 0))
+    model = massless.build()
+    q = torch.zeros(1, dtype=torch_f64)
+    assert torch.isnan(tc.center_of_mass(model, q)).all()         # documented: NaN
+    with tc.check_finite():
+        for fn in (tc.center_of_mass, tc.centroidal_momentum, tc.com_jacobian,
+                   tc.centroidal_derivatives):
+            with pytest.raises(ValueError, match="the total mass of 'massless' must be "
+                                                 "positive, found 0"):
+                fn(model, q)
+        tc.center_of_mass(mixed_tree(), torch.zeros(mixed_tree().nq, dtype=torch_f64))
+
+
 # --- input validation ---------------------------------------------------------------------
 
 

@@ -173,6 +173,35 @@ def test_fixed_joint_merging_matches_pinocchio(floating):
         close(fm.p[k], np.array(oMf.translation), 1e-14)
 
 
+def test_zero_velocity_and_effort_limits_are_kept_as_pinocchio_keeps_them():
+    xml = MERGE_URDF.replace('effort="10" velocity="3"', 'effort="0" velocity="0"')
+    assert xml != MERGE_URDF
+    pm = pin.buildModelFromXML(xml)
+    ours, theirs = Model.from_urdf(xml), Model.from_pinocchio(pm)
+    assert pm.velocityLimit[0] == pm.effortLimit[0] == 0.0
+    assert torch.equal(ours.v_limit, theirs.v_limit)
+    assert torch.equal(ours.tau_limit, theirs.tau_limit)
+    assert ours.v_limit[0] == ours.tau_limit[0] == 0.0
+    # no <limit> (the continuous joint) stays unbounded
+    assert math.isinf(ours.v_limit[-1]) and math.isinf(ours.tau_limit[-1])
+
+
+@pytest.mark.parametrize("name", ["root", "child"])
+def test_link_named_world_on_a_floating_base(name):
+    xml = MERGE_URDF.replace('"base"', '"__world__"') if name == "root" else \
+        MERGE_URDF.replace('"plate"', '"__world__"')
+    assert xml != MERGE_URDF
+    model = Model.from_urdf(xml, floating_base=True)
+    check_against_pinocchio(model, pin.buildModelFromXML(xml, pin.JointModelFreeFlyer()), 1e-15)
+    b = ModelBuilder()
+    b.add_root("base", floating=True, mass=1.0)
+    with pytest.raises(KeyError, match="parent link '__world__' does not exist"):
+        b.add_joint("j", "__world__", "l", "revolute")
+    with pytest.raises(ValueError, match="'root_joint' is used twice; it is the free joint of "
+                                         "the floating root"):
+        b.add_joint("root_joint", "base", "l", "revolute")
+
+
 def test_builder_fixed_merging_equals_pinocchio_appended_bodies():
     """ModelBuilder merges fixed joints like Pinocchio's appendBodyToJoint (random tree)."""
     spec = rb.random_spec(["revolute", "fixed", "fixed", "spherical", "fixed", "prismatic"],
@@ -593,7 +622,7 @@ def test_builder_accepts_numpy_and_tensor_values_and_can_skip_the_inertia_check(
     close(model.R_off[0], R, 1e-15)
     assert float(model.mass[0]) == 2.0 and float(model.mass[1]) == 1.5
     assert model.q_lower[0] == -1.0 and model.q_upper[0] == 1.0 and model.v_limit[0] == 3.0
-    assert math.isinf(model.tau_limit[0])                          # 0: no limit, as before
+    assert model.tau_limit[0] == 0.0                 # kept, as Pinocchio keeps it; None: inf
     rod = torch.diag(torch.tensor([1.0, 1.0, 2.5], dtype=F64))     # violates the triangle law
     loose = ModelBuilder(check_inertia=False)
     loose.add_joint("j1", "base", "l1", "revolute", mass=1.0, inertia=rod)

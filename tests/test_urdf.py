@@ -399,6 +399,42 @@ INVALID = {
         ),
         "joint 'j': limit lower=2.0 is greater than upper=1.0",
     ),
+    # Python's float() reads these; URDF parsers in C++ (urdfdom) refuse them
+    "underscore_number": (
+        two_links(joint("j", "a", "b", body=f'<origin xyz="1_0 0 0"/><axis xyz="0 0 1"/>{LIMIT}')),
+        r"joint 'j': <origin xyz> is not a list of decimal numbers: '1_0 0 0'",
+    ),
+    "hex_inertia": (two_links(ixy="0x1"), r"link 'b': <inertia ixy> is not a list of decimal"),
+    "limit_text": (
+        two_links(joint("j", "a", "b",
+                        body='<axis xyz="0 0 1"/><limit effort="1" velocity="1" lower="-1" '
+                             'upper="1 rad"/>')),
+        r"joint 'j': <limit upper> is not a list of decimal numbers: '1 rad'",
+    ),
+    "axis_without_xyz": (
+        two_links(joint("j", "a", "b", body=f"<axis/>{LIMIT}")),
+        "joint 'j': <axis> has no 'xyz' attribute",
+    ),
+    "revolute_without_limit": (
+        two_links(joint("j", "a", "b", body='<axis xyz="0 0 1"/>')),
+        "joint 'j': a revolute joint needs a <limit> element .* 'continuous'",
+    ),
+    "prismatic_without_limit": (
+        two_links(joint("j", "a", "b", "prismatic", body='<axis xyz="0 0 1"/>')),
+        "joint 'j': a prismatic joint needs a <limit> element",
+    ),
+    "negative_velocity_limit": (
+        two_links(joint("j", "a", "b",
+                        body='<axis xyz="0 0 1"/><limit effort="1" velocity="-2" lower="0" '
+                             'upper="1"/>')),
+        r"joint 'j': limit velocity=-2.0 must be >= 0",
+    ),
+    "negative_effort_limit": (
+        two_links(joint("j", "a", "b",
+                        body='<axis xyz="0 0 1"/><limit effort="-1" velocity="2" lower="0" '
+                             'upper="1"/>')),
+        r"joint 'j': limit effort=-1.0 must be >= 0",
+    ),
 }
 
 
@@ -407,6 +443,11 @@ def test_invalid_urdf_raises(case: str) -> None:
     xml, phrase = INVALID[case]
     with pytest.raises(URDFError, match=phrase):
         read_urdf(xml, mimic="error")
+
+
+def test_xml_string_with_byte_order_mark() -> None:
+    tree = read_urdf("\ufeff" + two_links())
+    assert [j.name for j in tree.joints] == ["j"]
 
 
 def test_triangle_tolerance_accepts_degenerate_rod() -> None:

@@ -25,7 +25,8 @@ _CHECK_FINITE = [False]
 @contextlib.contextmanager
 def check_finite(enabled: bool = True) -> Iterator[None]:
     """Within this context, non-finite states (q, qd, qdd, tau, ...), gravity and external
-    wrenches passed to the public functions raise ValueError."""
+    wrenches passed to the public functions raise ValueError, and so does a model whose
+    total mass is not positive in the centroidal functions, which divide by it."""
     previous = _CHECK_FINITE[0]
     _CHECK_FINITE[0] = enabled
     try:
@@ -141,6 +142,13 @@ def check_values(name: str, x: Tensor) -> None:
     """Under :func:`check_finite`, ValueError if ``x`` has NaN or Inf entries."""
     if _CHECK_FINITE[0] and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or Inf values (check_finite is enabled)")
+
+
+def check_positive(name: str, x: Tensor) -> None:
+    """Under :func:`check_finite`, ValueError if ``x`` has entries that are not positive."""
+    if _CHECK_FINITE[0] and not bool((x > 0).all()):
+        raise ValueError(f"{name} must be positive, found {x.min().item():g} "
+                         "(check_finite is enabled)")
 
 
 def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "items"

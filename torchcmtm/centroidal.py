@@ -48,7 +48,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_state, constant_tensor
+from ._checks import as_state, check_positive, constant_tensor
 from .dynamics import world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
@@ -127,9 +127,16 @@ class _Parts(NamedTuple):
     centroidal: Centroidal
 
 
+def _check_total_mass(model: Model) -> None:
+    """Under :func:`~torchcmtm.check_finite`, ValueError unless the total mass is positive
+    (the centre of mass divides by it)."""
+    check_positive(f"the total mass of {model.name!r}", model.mass.sum(-1))
+
+
 def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
            derivatives: bool) -> _Parts:
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
+    _check_total_mass(model)
     kin = kinematics(model, q, qd, qdd, None)
     Mw = inertia_matrix_from_params(*world_inertias(model, kin))
     nu = vec(apply_A, kin.R, kin.p, kin.v)
@@ -164,7 +171,8 @@ def centroidal_momentum(model: Model, q: Tensor, qd: Tensor | None = None,
     """Total mass, CoM, centroidal momentum, its rate and the centroidal momentum matrix.
 
     Args:
-        model: the kinematic tree (positive total mass).
+        model: the kinematic tree (positive total mass: with a zero total mass the results
+            are NaN, and under :func:`~torchcmtm.check_finite` ValueError is raised).
         q: (*B, nq); qd, qdd: (*B, nv) psi and psidot (v layout); zeros if None.
 
     Returns:
@@ -183,6 +191,7 @@ def centroidal_momentum_matrix(model: Model, q: Tensor) -> Tensor:
 def center_of_mass(model: Model, q: Tensor) -> Tensor:
     """Centre of mass ``c = sum_k m_k (p_k + R_k c_k) / sum_k m_k`` (*B, 3), world frame."""
     q, _, _, _ = as_state(model, q)
+    _check_total_mass(model)
     kin = kinematics(model, q, None, None, None)
     ck = kin.p + (kin.R @ model.com[..., None])[..., 0]
     m = model.mass

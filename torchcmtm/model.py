@@ -526,7 +526,10 @@ class Model:
         The file is read with a hardened XML parser and pytorch-kinematics' URDF object
         model (:func:`torchcmtm.urdf.read_urdf`); offsets and inertias are the file's own
         numbers in float64.  ``continuous`` joints are revolute; a joint without ``<axis>``
-        turns about +X.  Fixed joints are merged; each merged link stays a named frame.
+        turns about +X.  Revolute and prismatic joints need a ``<limit>`` (as the URDF
+        specification and Pinocchio require); its velocity and effort are kept as written,
+        0 included (Pinocchio's ``velocityLimit``, ``effortLimit``), and joints without one
+        are unbounded (+inf).  Fixed joints are merged; each merged link stays a named frame.
         With ``floating_base=True`` the root link gets a free joint named ``root_joint``.
         ``mimic`` and ``check_inertia`` are passed to :func:`~torchcmtm.urdf.read_urdf`
         (by default mimic joints stay independent, as in Pinocchio, with a warning).
@@ -786,9 +789,13 @@ class ModelBuilder:
         self._body(f"add_root {link!r}", mass, com, inertia)
         eye = torch.eye(3, dtype=torch.float64)
         if floating:
-            self._placement["__world__"] = (-1, eye, torch.zeros(3, dtype=torch.float64))
-            self.add_joint("root_joint", "__world__", link, "free", mass=mass, com=com,
+            # the world, a parent for the free joint only: a key that is not the root's
+            # name, removed again, so that it cannot collide with a link added later
+            world = "__world__" if link != "__world__" else "__world_of__world__"
+            self._placement[world] = (-1, eye, torch.zeros(3, dtype=torch.float64))
+            self.add_joint("root_joint", world, link, "free", mass=mass, com=com,
                            inertia=inertia)
+            del self._placement[world]
             return
         self._placement[link] = (-1, eye, torch.zeros(3, dtype=torch.float64))
         self._frames[link] = Frame(link, -1, eye, torch.zeros(3, dtype=torch.float64))
@@ -801,7 +808,8 @@ class ModelBuilder:
         """Add a joint from link ``parent`` to a new link ``child``; see the class doc.
 
         ``lower``, ``upper`` bound revolute and prismatic joints (ignored for the others);
-        a ``velocity_limit`` or ``effort_limit`` that is None or 0 means none (+inf).
+        a ``velocity_limit`` or ``effort_limit`` of None means none (+inf); 0 is kept, as
+        Pinocchio keeps it.
         """
         _check_str("add_joint", "name", name)
         where = f"add_joint {name!r}"
@@ -813,7 +821,9 @@ class ModelBuilder:
         if child in self._placement or (not self._placement and child == parent):
             raise ValueError(f"add_joint {name!r}: link {child!r} already exists")
         if name in self._names:
-            raise ValueError(f"add_joint: joint name {name!r} is used twice")
+            floating = name == "root_joint" and self._types[0] == JointType.FREE
+            raise ValueError(f"add_joint: joint name {name!r} is used twice"
+                             + ("; it is the free joint of the floating root" * floating))
         if type not in _TYPE_NAMES and type != "fixed":
             raise ValueError(f"add_joint {name!r}: unsupported joint type {type!r}; expected "
                              f"one of {sorted(_TYPE_NAMES) + ['fixed']}")
@@ -869,8 +879,8 @@ class ModelBuilder:
         bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC)
         self._lower += [lo if (bounded and lo is not None) else -math.inf] * nv
         self._upper += [hi if (bounded and hi is not None) else math.inf] * nv
-        self._vlim += [vlim if vlim else math.inf] * nv
-        self._tlim += [tlim if tlim else math.inf] * nv
+        self._vlim += [math.inf if vlim is None else vlim] * nv
+        self._tlim += [math.inf if tlim is None else tlim] * nv
         eye = torch.eye(3, dtype=torch.float64)
         self._placement[child] = (idx, eye, torch.zeros(3, dtype=torch.float64))
         self._frames[child] = Frame(child, idx, eye, torch.zeros(3, dtype=torch.float64))

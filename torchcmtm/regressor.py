@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._checks import as_state, check_floating, check_model
+from ._checks import as_state, check_floating, check_model, check_values
 from .dynamics import GRAVITY
 from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
 from .model import Model
@@ -53,6 +53,8 @@ def link_regressor(v: Tensor, vd: Tensor) -> Tensor:
     """
     check_floating("v", v, "(*, 6)", 6)
     check_floating("vd", vd, "(*, 6)", 6)
+    check_values("v", v)
+    check_values("vd", vd)
     if vd.dtype != v.dtype or vd.device != v.device:
         raise TypeError(f"v and vd must have one dtype and device, got {v.dtype} on "
                         f"{v.device} and {vd.dtype} on {vd.device}")
@@ -101,6 +103,7 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     floating-point tensor (the outputs have its dtype).
     """
     check_floating("pi", pi, "(*, 10 L) with L >= 1")
+    check_values("pi", pi)
     p = pi.unflatten(-1, (-1, 10))
     m, h, s = p[..., 0], p[..., 1:4], p[..., 4:]
     I = torch.stack((s[..., 0], s[..., 1], s[..., 3], s[..., 1], s[..., 2], s[..., 4],

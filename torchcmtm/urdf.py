@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 from collections import Counter
 from dataclasses import dataclass
@@ -84,9 +85,13 @@ def read_urdf(
 ) -> URDFTree:
     """Read and validate a URDF given as a file path or as an XML string.
 
-    ``source`` is treated as XML when, after stripping leading whitespace, it starts with
-    ``'<'``; otherwise it is a path (a missing file raises :class:`FileNotFoundError`).
+    ``source`` is treated as XML when, after stripping leading whitespace (and a byte-order
+    mark), it starts with ``'<'``; otherwise it is a path (a missing file raises
+    :class:`FileNotFoundError`).
     Links without ``<inertial>`` are massless; one :class:`UserWarning` names them all.
+    Numbers must be decimal literals, revolute and prismatic joints need a ``<limit>`` with
+    velocity and effort >= 0, and an ``<axis>`` needs its ``xyz`` (as in Pinocchio's
+    urdfdom).
 
     Args:
         mimic: what to do with ``<mimic>`` on a moving joint: ``"independent"`` (default,
@@ -127,7 +132,7 @@ def _read_bytes(source: str | os.PathLike) -> bytes:
     if not isinstance(source, (str, bytes, os.PathLike)):
         raise TypeError("source must be a URDF file path (str or os.PathLike) or a URDF XML "
                         f"string, got {type(source).__name__}")
-    if isinstance(source, str) and source.lstrip().startswith("<"):
+    if isinstance(source, str) and source.lstrip("\ufeff \t\r\n").startswith("<"):
         return source.encode("utf-8")
     with open(os.fspath(source), "rb") as f:
         return f.read()
@@ -160,7 +165,40 @@ def _parse_xml(data: bytes) -> etree._Element:
             # pytorch-kinematics would read a missing link attribute as the string 'None'.
             if element is not None and element.get("link") is None:
                 raise URDFError(f"joint {joint.get('name')!r}: <{end}> has no 'link' attribute")
+        axis = joint.find("axis")
+        if axis is not None and axis.get("xyz") is None:
+            raise URDFError(f"joint {joint.get('name')!r}: <axis> has no 'xyz' attribute")
+    _check_numbers(root)
     return root
+
+
+# the attributes read as numbers, by element path below <robot>
+_NUMERIC = {
+    "joint": {"origin": ("xyz", "rpy"), "axis": ("xyz",),
+              "limit": ("lower", "upper", "effort", "velocity")},
+    "link": {"inertial/origin": ("xyz", "rpy"), "inertial/mass": ("value",),
+             "inertial/inertia": _INERTIA_KEYS},
+}
+# decimal literals, and the words of inf and nan (refused as non-finite when converted)
+_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)",
+                     re.IGNORECASE)
+
+
+def _check_numbers(root: etree._Element) -> None:
+    """Require every number this library reads to be a decimal literal, as URDF parsers in
+    C++ (Pinocchio's urdfdom) do: Python's ``float`` also reads ``1_0`` as 10.  Non-finite
+    values get their own message from :func:`_floats`."""
+    for kind, paths in _NUMERIC.items():
+        for owner in root.iterfind(kind):
+            for path, attributes in paths.items():
+                for element in owner.iterfind(path):
+                    for attribute in attributes:
+                        text = element.get(attribute)
+                        bad = [t for t in (text or "").split() if not _NUMBER.fullmatch(t)]
+                        if bad:
+                            raise URDFError(f"{kind} {owner.get('name')!r}: <{path.split('/')[-1]}"
+                                            f" {attribute}> is not a list of decimal numbers: "
+                                            f"{text!r}")
 
 
 # notes of pytorch-kinematics' URDF object model on elements this library does not read
@@ -276,6 +314,9 @@ def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
         raise URDFError(f"{where}: axis must be non-zero, found {list(axis)}")
     axis = tuple(a / norm for a in axis) if norm > 0.0 else (1.0, 0.0, 0.0)
     lower = upper = velocity = effort = None
+    if joint.limit is None and joint.type in ("revolute", "prismatic"):
+        raise URDFError(f"{where}: a {joint.type} joint needs a <limit> element (URDF "
+                        "specification; an unbounded revolute joint is 'continuous')")
     if joint.limit is not None:
         lim = joint.limit
         lower, upper, velocity, effort = _floats(
@@ -283,6 +324,9 @@ def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
         )
         if joint.type in ("revolute", "prismatic") and lower > upper:
             raise URDFError(f"{where}: limit lower={lower} is greater than upper={upper}")
+        for name, x in (("velocity", velocity), ("effort", effort)):
+            if x < 0.0:
+                raise URDFError(f"{where}: limit {name}={x} must be >= 0")
     return URDFJoint(
         joint.name,
         joint.type,
