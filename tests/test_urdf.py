@@ -402,14 +402,26 @@ INVALID = {
     # Python's float() reads these; URDF parsers in C++ (urdfdom) refuse them
     "underscore_number": (
         two_links(joint("j", "a", "b", body=f'<origin xyz="1_0 0 0"/><axis xyz="0 0 1"/>{LIMIT}')),
-        r"joint 'j': <origin xyz> is not a list of decimal numbers: '1_0 0 0'",
+        r"joint 'j': <origin xyz> must be decimal numbers, found '1_0 0 0'",
     ),
-    "hex_inertia": (two_links(ixy="0x1"), r"link 'b': <inertia ixy> is not a list of decimal"),
+    "hex_inertia": (two_links(ixy="0x1"), r"link 'b': <inertia ixy> must be decimal numbers"),
+    "arabic_digits": (robot(link("a", mass="\u0662\u0665")),
+                      r"link 'a': <mass value> must be decimal numbers"),
+    "fullwidth_digit": (
+        two_links(joint("j", "a", "b",
+                        body=f'<origin xyz="\uff11 0 0"/><axis xyz="0 0 1"/>{LIMIT}')),
+        r"joint 'j': <origin xyz> must be decimal numbers",
+    ),
+    "no_break_space": (
+        two_links(joint("j", "a", "b",
+                        body=f'<origin xyz="1\u00a00 0"/><axis xyz="0 0 1"/>{LIMIT}')),
+        r"joint 'j': <origin xyz> must be decimal numbers",
+    ),
     "limit_text": (
         two_links(joint("j", "a", "b",
                         body='<axis xyz="0 0 1"/><limit effort="1" velocity="1" lower="-1" '
                              'upper="1 rad"/>')),
-        r"joint 'j': <limit upper> is not a list of decimal numbers: '1 rad'",
+        r"joint 'j': <limit upper> must be decimal numbers, found '1 rad'",
     ),
     "axis_without_xyz": (
         two_links(joint("j", "a", "b", body=f"<axis/>{LIMIT}")),
@@ -421,7 +433,7 @@ INVALID = {
     ),
     "prismatic_without_limit": (
         two_links(joint("j", "a", "b", "prismatic", body='<axis xyz="0 0 1"/>')),
-        "joint 'j': a prismatic joint needs a <limit> element",
+        r"joint 'j': a prismatic joint needs a <limit> element \(URDF specification\)$",
     ),
     "negative_velocity_limit": (
         two_links(joint("j", "a", "b",

@@ -821,9 +821,9 @@ class ModelBuilder:
         if child in self._placement or (not self._placement and child == parent):
             raise ValueError(f"add_joint {name!r}: link {child!r} already exists")
         if name in self._names:
-            floating = name == "root_joint" and self._types[0] == JointType.FREE
+            root = name == "root_joint" and self._types[0] == JointType.FREE
             raise ValueError(f"add_joint: joint name {name!r} is used twice"
-                             + ("; it is the free joint of the floating root" * floating))
+                             + ("; it is the free joint of the floating root" if root else ""))
         if type not in _TYPE_NAMES and type != "fixed":
             raise ValueError(f"add_joint {name!r}: unsupported joint type {type!r}; expected "
                              f"one of {sorted(_TYPE_NAMES) + ['fixed']}")

@@ -89,9 +89,9 @@ def read_urdf(
     mark), it starts with ``'<'``; otherwise it is a path (a missing file raises
     :class:`FileNotFoundError`).
     Links without ``<inertial>`` are massless; one :class:`UserWarning` names them all.
-    Numbers must be decimal literals, revolute and prismatic joints need a ``<limit>`` with
-    velocity and effort >= 0, and an ``<axis>`` needs its ``xyz`` (as in Pinocchio's
-    urdfdom).
+    Numbers must be ASCII decimal literals, and revolute and prismatic joints need a
+    ``<limit>`` with velocity and effort >= 0 (as in Pinocchio's urdfdom); an ``<axis>``
+    needs its ``xyz`` (Pinocchio would build a zero axis).
 
     Args:
         mimic: what to do with ``<mimic>`` on a moving joint: ``"independent"`` (default,
@@ -180,24 +180,25 @@ _NUMERIC = {
              "inertial/inertia": _INERTIA_KEYS},
 }
 # decimal literals, and the words of inf and nan (refused as non-finite when converted)
-_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)",
+_NUMBER = re.compile(r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf|infinity|nan)",
                      re.IGNORECASE)
+_SPACE = re.compile(r"[ \t\r\n]+")
 
 
 def _check_numbers(root: etree._Element) -> None:
-    """Require every number this library reads to be a decimal literal, as URDF parsers in
-    C++ (Pinocchio's urdfdom) do: Python's ``float`` also reads ``1_0`` as 10.  Non-finite
-    values get their own message from :func:`_floats`."""
+    """Require every number this library reads to be an ASCII decimal literal, separated by
+    ASCII whitespace, as URDF parsers in C++ (Pinocchio's urdfdom) do: Python's ``float``
+    also reads ``1_0`` as 10 and other scripts' digits.  Non-finite values get their own
+    message from :func:`_floats`."""
     for kind, paths in _NUMERIC.items():
         for owner in root.iterfind(kind):
             for path, attributes in paths.items():
                 for element in owner.iterfind(path):
                     for attribute in attributes:
-                        text = element.get(attribute)
-                        bad = [t for t in (text or "").split() if not _NUMBER.fullmatch(t)]
-                        if bad:
+                        text = (element.get(attribute) or "").strip(" \t\r\n")
+                        if any(not _NUMBER.fullmatch(t) for t in _SPACE.split(text) if t):
                             raise URDFError(f"{kind} {owner.get('name')!r}: <{path.split('/')[-1]}"
-                                            f" {attribute}> is not a list of decimal numbers: "
+                                            f" {attribute}> must be decimal numbers, found "
                                             f"{text!r}")
 
 
@@ -315,8 +316,9 @@ def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
     axis = tuple(a / norm for a in axis) if norm > 0.0 else (1.0, 0.0, 0.0)
     lower = upper = velocity = effort = None
     if joint.limit is None and joint.type in ("revolute", "prismatic"):
+        hint = "; an unbounded revolute joint is 'continuous'" if joint.type == "revolute" else ""
         raise URDFError(f"{where}: a {joint.type} joint needs a <limit> element (URDF "
-                        "specification; an unbounded revolute joint is 'continuous')")
+                        f"specification{hint})")
     if joint.limit is not None:
         lim = joint.limit
         lower, upper, velocity, effort = _floats(
