@@ -73,6 +73,56 @@ def measure(fn: Callable[[], object], repeats: int = 7, min_time: float = 0.05,
             "min_s": times[0], "repeats": repeats, "number": number}
 
 
+def first_call(fn: Callable[[], object], device: torch.device | str = "cpu") -> float:
+    """Seconds of one call of ``fn``."""
+    sync = synchronizer(device)
+    sync()
+    t0 = time.perf_counter()
+    fn()
+    sync()
+    return time.perf_counter() - t0
+
+
+def interleaved(fns: dict, first: dict, budget_s: float, device: torch.device | str = "cpu"
+                ) -> dict:
+    """Median and min seconds per call of each callable of ``fns``, repeats interleaved.
+
+    ``first`` holds each callable's first-call seconds.  In each round every callable runs
+    ``number`` calls in a row (chosen so that one repeat lasts about ``min(0.2, budget_s /
+    20)`` s, like :func:`measure`), for 3 to 7 repeats within about ``budget_s``; cycling
+    through the callables round by round lets a slow phase of a shared machine hit all of
+    them alike, so that same-run ratios are steadier.  A callable that raises gets the
+    message ``"failed: ..."`` instead of its timings.
+    """
+    sync = synchronizer(device)
+    min_time = min(0.2, budget_s / 20)
+    number = {k: max(1, min(10_000, math.ceil(min_time / max(first[k], 1e-9)))) for k in fns}
+    repeats = {k: int(min(7, max(3, budget_s / max(first[k], 1e-9) / 2))) for k in fns}
+    times: dict = {k: [] for k in fns}
+    out: dict = {}
+    for r in range(max(repeats.values(), default=0)):
+        for k, fn in fns.items():
+            if r >= repeats[k] or k in out:
+                continue
+            try:
+                sync()
+                t0 = time.perf_counter()
+                for _ in range(number[k]):
+                    fn()
+                sync()
+            except Exception as e:
+                out[k] = f"failed: {type(e).__name__}: {str(e)[:300]}"
+                continue
+            times[k].append((time.perf_counter() - t0) / number[k])
+    for k in fns:
+        if k not in out:
+            ts = sorted(times[k])
+            n = len(ts)
+            med = ts[n // 2] if n % 2 else 0.5 * (ts[n // 2 - 1] + ts[n // 2])
+            out[k] = {"median_s": med, "min_s": ts[0], "repeats": n, "number": number[k]}
+    return out
+
+
 # --- environment -------------------------------------------------------------------------
 
 

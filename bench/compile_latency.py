@@ -24,6 +24,7 @@ import argparse
 import time
 
 from _common import (
+    first_call,
     load_robot,
     machine_info,
     print_table,
@@ -32,7 +33,7 @@ from _common import (
     save_results,
     set_threads,
 )
-from throughput import ROBOTS, compiled_difference, first_call, make_callable, time_points
+from throughput import ROBOTS, compiled_difference, make_callable, time_points
 
 METHODS = ("analytical", "compiled", "compiled_cpp_wrapper", "pinocchio")
 

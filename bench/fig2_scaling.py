@@ -25,7 +25,7 @@ import math
 import time
 
 import torch
-from _common import machine_info, measure, print_table, result_stem, save_results, set_threads
+from _common import interleaved, machine_info, print_table, result_stem, save_results, set_threads
 from conventional import ConventionalJacobian
 
 import torchcmtm
@@ -58,22 +58,6 @@ def random_chain(n: int, seed: int = 0) -> torchcmtm.Model:
     return b.build()
 
 
-def timed(fn, budget_s: float) -> tuple[object, dict]:
-    """Run ``fn`` once (result kept), then time it within about ``budget_s`` seconds.
-
-    A first call longer than half the budget is itself the single timing (the code paths
-    were warmed up at the smaller sizes); otherwise :func:`measure` takes the median of
-    3 to 7 repeats.
-    """
-    t0 = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t0
-    if first > budget_s / 2:
-        return out, {"median_s": first, "min_s": first, "repeats": 1, "number": 1}
-    repeats = int(min(7, max(3, budget_s / max(first, 1e-9) - 1)))
-    return out, measure(fn, repeats=repeats, min_time=min(0.2, budget_s / 20))
-
-
 def slope(ns, ts) -> float:
     """Least-squares slope of log t against log N."""
     x = torch.tensor([math.log(n) for n in ns], dtype=torch.float64)
@@ -83,33 +67,56 @@ def slope(ns, ts) -> float:
 
 
 def run(ns, batches, budget_s: float) -> list[dict]:
+    """Time both methods at every N, batch by batch.
+
+    Each (method, N) is called once, and the two rows are checked equal.  A first call
+    longer than ``budget_s / 2`` is that point's single timing (the code paths were warmed
+    up at the smaller sizes); the other points of the batch are timed together by
+    :func:`_common.interleaved`, round by round across all N and both methods, so that a
+    slow phase of the machine does not fall on one N alone and bend the fitted slopes.
+    """
     rows = []
     for B in batches:
+        fns, first, checks = {}, {}, {}
         for n in ns:
             model = random_chain(n)
             g = torch.Generator().manual_seed(n)
             q, qd, qdd = (torch.randn(B, n, generator=g, dtype=torch.float64)
                           for _ in range(3))
-            J_cmtm, t_cmtm = timed(functools.partial(
-                torchcmtm.torque_jacobian, model, q, qd, qdd, rows=[0]), budget_s)
-            J_conv, t_conv = timed(functools.partial(
-                ConventionalJacobian(model), q, qd, qdd), budget_s)
+            fns[n, "cmtm"] = functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd,
+                                               rows=[0])
+            fns[n, "conventional"] = functools.partial(ConventionalJacobian(model), q, qd, qdd)
+            t0 = time.perf_counter()
+            J_cmtm = fns[n, "cmtm"]()
+            t1 = time.perf_counter()
+            J_conv = fns[n, "conventional"]()
+            first[n, "cmtm"], first[n, "conventional"] = t1 - t0, time.perf_counter() - t1
             scale = max(float(x.abs().max()) for x in J_cmtm)
             err = max(float((a[..., :1, :] - b).abs().max()) for a, b in zip(J_conv, J_cmtm))
             assert err <= 1e-10 * max(scale, 1.0), \
                 f"N={n}, batch {B}: conventional and CMTM rows differ by {err:.3g} " \
                 f"(scale {scale:.3g})"
+            checks[n] = {"max_abs_diff": err, "jacobian_scale": scale}
+            del J_cmtm, J_conv
+            print(f"batch {B}, N = {n}: first calls {first[n, 'cmtm']:.3g} s (CMTM), "
+                  f"{first[n, 'conventional']:.3g} s (conventional); rows agree to {err:.3g}",
+                  flush=True)
+        times = {k: {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
+                 for k, t in first.items() if t > budget_s / 2}
+        times.update(interleaved({k: f for k, f in fns.items() if k not in times}, first,
+                                 budget_s))
+        failed = {k: t for k, t in times.items() if isinstance(t, str)}
+        if failed:
+            raise RuntimeError(f"batch {B}: a timed call failed after its first call: {failed}")
+        for n in ns:
+            t_cmtm, t_conv = times[n, "cmtm"], times[n, "conventional"]
             rows.append({"batch": B, "N": n,
                          "cmtm_s": t_cmtm["median_s"], "cmtm_min_s": t_cmtm["min_s"],
                          "cmtm_repeats": t_cmtm["repeats"],
                          "conventional_s": t_conv["median_s"],
                          "conventional_min_s": t_conv["min_s"],
                          "conventional_repeats": t_conv["repeats"],
-                         "ratio": t_conv["median_s"] / t_cmtm["median_s"],
-                         "max_abs_diff": err, "jacobian_scale": scale})
-            print_table(rows[-1:], ["batch", "N", "cmtm_s", "conventional_s", "ratio",
-                                    "max_abs_diff"], title="" if len(rows) > 1 else
-                        "progress (median seconds per Jacobian)")
+                         "ratio": t_conv["median_s"] / t_cmtm["median_s"], **checks[n]})
     return rows
 
 

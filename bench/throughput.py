@@ -63,6 +63,8 @@ import torch
 from _common import (
     RESULTS,
     ROBOT_FILES,
+    first_call,
+    interleaved,
     load_robot,
     machine_info,
     print_table,
@@ -71,7 +73,6 @@ from _common import (
     robots_dir,
     save_results,
     set_threads,
-    synchronizer,
     write_results,
 )
 
@@ -297,29 +298,14 @@ def compiled_difference(fn, model, q, qd, qdd) -> float:
 # --- timing ---------------------------------------------------------------------------------
 
 
-def first_call(fn, device) -> float:
-    """Seconds of one call of ``fn``."""
-    sync = synchronizer(device)
-    sync()
-    t0 = time.perf_counter()
-    fn()
-    sync()
-    return time.perf_counter() - t0
-
-
 def time_points(fns: dict, batch: int, budget_s: float, device) -> dict:
     """Per-call and per-sample seconds of each callable of ``fns``, their repeats interleaved.
 
     Each callable is called once (``first_call_s``).  One whose call takes more than
-    ``budget_s / 2`` is timed by one more call.  The others are timed in rounds: in each
-    round every callable runs ``number`` calls in a row (chosen so that one repeat lasts
-    about ``min(0.2, budget_s / 20)`` s, like :func:`_common.measure`), for 3 to 7 repeats
-    within about ``budget_s``; cycling through the callables round by round lets a slow
-    phase of a shared machine hit all of them alike, so that same-run ratios are steadier.
-    Median and min over the repeats.  A callable that raises gets the message
-    ``"failed: ..."`` instead of its timings.
+    ``budget_s / 2`` is timed by one more call; the others by
+    :func:`_common.interleaved`.  Median and min over the repeats.  A callable that raises
+    gets the message ``"failed: ..."`` instead of its timings.
     """
-    sync = synchronizer(device)
     out: dict = {}
     first: dict = {}
     for k, fn in fns.items():
@@ -330,31 +316,7 @@ def time_points(fns: dict, batch: int, budget_s: float, device) -> dict:
     for k in [k for k in first if first[k] > budget_s / 2]:   # one more call is the timing
         t = first_call(fns[k], device)
         out[k] = {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
-    fast = [k for k in first if k not in out]
-    min_time = min(0.2, budget_s / 20)
-    number = {k: max(1, min(10_000, math.ceil(min_time / max(first[k], 1e-9)))) for k in fast}
-    repeats = {k: int(min(7, max(3, budget_s / max(first[k], 1e-9) / 2))) for k in fast}
-    times: dict = {k: [] for k in fast}
-    for r in range(max(repeats.values(), default=0)):
-        for k in fast:
-            if r >= repeats[k] or k in out:
-                continue
-            try:
-                sync()
-                t0 = time.perf_counter()
-                for _ in range(number[k]):
-                    fns[k]()
-                sync()
-            except Exception as e:
-                out[k] = f"failed: {type(e).__name__}: {str(e)[:300]}"
-                continue
-            times[k].append((time.perf_counter() - t0) / number[k])
-    for k in fast:
-        if k not in out:
-            ts = sorted(times[k])
-            n = len(ts)
-            med = ts[n // 2] if n % 2 else 0.5 * (ts[n // 2 - 1] + ts[n // 2])
-            out[k] = {"median_s": med, "min_s": ts[0], "repeats": n, "number": number[k]}
+    out.update(interleaved({k: fns[k] for k in first if k not in out}, first, budget_s, device))
     for k, r in out.items():
         if isinstance(r, dict):
             out[k] = {"first_call_s": first[k], "per_call_s": r["median_s"],
