@@ -40,39 +40,6 @@ def synchronizer(device: torch.device | str) -> Callable[[], None]:
     return lambda: None
 
 
-def measure(fn: Callable[[], object], repeats: int = 7, min_time: float = 0.05,
-            device: torch.device | str = "cpu", warmup: int = 1,
-            max_number: int = 10_000) -> dict:
-    """Seconds per call of ``fn``: median (and min) over ``repeats`` timed repeats.
-
-    After ``warmup`` untimed calls, each repeat runs ``fn`` ``number`` times in a row, with
-    ``number`` chosen from the warm-up so that one repeat lasts about ``min_time`` seconds
-    (like :mod:`timeit`'s autorange).  ``time.perf_counter`` brackets each repeat, with
-    ``torch.cuda.synchronize()`` before and after on CUDA.
-    """
-    sync = synchronizer(device)
-    t_first = math.inf
-    for _ in range(max(warmup, 1)):
-        sync()
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        t_first = min(t_first, time.perf_counter() - t0)
-    number = max(1, min(max_number, math.ceil(min_time / max(t_first, 1e-9))))
-    times = []
-    for _ in range(repeats):
-        sync()
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        sync()
-        times.append((time.perf_counter() - t0) / number)
-    times.sort()
-    return {"median_s": times[len(times) // 2] if len(times) % 2 else
-            0.5 * (times[len(times) // 2 - 1] + times[len(times) // 2]),
-            "min_s": times[0], "repeats": repeats, "number": number}
-
-
 def first_call(fn: Callable[[], object], device: torch.device | str = "cpu") -> float:
     """Seconds of one call of ``fn``."""
     sync = synchronizer(device)
@@ -88,11 +55,11 @@ def interleaved(fns: dict, first: dict, budget_s: float, device: torch.device | 
     """Median and min seconds per call of each callable of ``fns``, repeats interleaved.
 
     ``first`` holds each callable's first-call seconds.  In each round every callable runs
-    ``number`` calls in a row (chosen so that one repeat lasts about ``min(0.2, budget_s /
-    20)`` s, like :func:`measure`), for 3 to 7 repeats within about ``budget_s``; cycling
-    through the callables round by round lets a slow phase of a shared machine hit all of
-    them alike, so that same-run ratios are steadier.  A callable that raises gets the
-    message ``"failed: ..."`` instead of its timings.
+    ``number`` calls in a row (chosen from the first call so that one repeat lasts about
+    ``min(0.2, budget_s / 20)`` s, like :mod:`timeit`'s autorange), for 3 to 7 repeats
+    within about ``budget_s``; cycling through the callables round by round lets a slow
+    phase of a shared machine hit all of them alike, so that same-run ratios are steadier.
+    A callable that raises gets the message ``"failed: ..."`` instead of its timings.
     """
     sync = synchronizer(device)
     min_time = min(0.2, budget_s / 20)
