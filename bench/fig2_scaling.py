@@ -69,14 +69,20 @@ def slope(ns, ts) -> float:
 def run(ns, batches, budget_s: float) -> list[dict]:
     """Time both methods at every N, batch by batch.
 
-    Each (method, N) is called once, and the two rows are checked equal.  A first call
-    longer than ``budget_s / 2`` is that point's single timing (the code paths were warmed
-    up at the smaller sizes); the other points of the batch are timed together by
+    Both methods are first warmed up on a two-joint chain (the process's one-time costs
+    would otherwise land in the first call at the smallest N, from which the number of
+    calls per repeat is chosen).  Each (method, N) is then called once, and the two rows
+    are checked equal.  A first call longer than ``budget_s / 2`` is that point's single
+    timing; the other points of the batch are timed together by
     :func:`_common.interleaved`, round by round across all N and both methods, so that a
     slow phase of the machine does not fall on one N alone and bend the fitted slopes.
     """
     rows = []
     for B in batches:
+        warm = random_chain(2)
+        state = torch.zeros(B, 2, dtype=torch.float64)
+        torchcmtm.torque_jacobian(warm, state, state, state, rows=[0])
+        ConventionalJacobian(warm)(state, state, state)
         fns, first, checks = {}, {}, {}
         for n in ns:
             model = random_chain(n)
