@@ -346,6 +346,44 @@ def test_model_argument_must_be_a_model():
             fn(None, q)
     with pytest.raises(TypeError, match="model must be a torchcmtm.Model, got str"):
         tc.layers.ModelModule("ur5")
+    with pytest.raises(TypeError, match=r"got str; load a URDF with torchcmtm\.Model\.from_urdf"):
+        tc.inverse_dynamics("ur5_robot.urdf", q)
+
+
+def test_pinocchio_objects_get_conversion_hints():
+    import pinocchio as pin
+
+    model = mixed_tree()                      # a free root, a spherical joint: quaternions
+    pm = pin.buildSampleModelManipulator()
+    with pytest.raises(TypeError, match=r"got pinocchio\.\S*Model; convert a Pinocchio model "
+                                        r"with torchcmtm\.Model\.from_pinocchio\(pm\)"):
+        tc.inverse_dynamics(pm, torch.zeros(model.nq, dtype=torch_f64))
+    q = random_state(model, seed=2)[0]
+    q_pin = model.q_to_pinocchio(q)
+    assert q_pin.shape[-1] != model.nq
+    with pytest.raises(ValueError, match=r"size of Pinocchio's configuration .* "
+                                         r"model\.q_from_pinocchio\(q\) converts it"):
+        tc.inverse_dynamics(model, q_pin)
+    torch.testing.assert_close(tc.inverse_dynamics(model, model.q_from_pinocchio(q_pin)).tau,
+                               tc.inverse_dynamics(model, q).tau, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError) as info:                  # no hint for a velocity
+        tc.inverse_dynamics(model, q, torch.zeros(q_pin.shape[-1], dtype=torch_f64))
+    assert "Pinocchio" not in str(info.value)
+
+
+@pytest.mark.parametrize("layer", ["InverseDynamics", "ForwardKinematics", "TorqueJacobian",
+                                   "ForwardDynamics"])
+def test_layers_name_their_own_conversion(layer):
+    model = mixed_tree()
+    q, qd, qdd = (x.float() for x in random_state(model, seed=3))
+    module = getattr(tc, layer)(model)
+    model.to(dtype=torch.float32)            # converting the caller's model does not help
+    with pytest.raises(TypeError, match=r"q has dtype torch\.float32 on cpu, but the layer's "
+                                        r"model has torch\.float64 on cpu; convert the layer "
+                                        r"\(layer\.to\(torch\.float32\)\) or q"):
+        module(q, qd, qdd)
+    module.to(torch.float32)
+    module(q, qd, qdd)
     for bad in (None, 5, ["mass", 3]):
         with pytest.raises(TypeError, match="learnable must be a parameter name"):
             tc.layers.ModelModule(model, learnable=bad)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import numbers
 import operator
+import os
 import reprlib
 from collections.abc import Callable, Iterator
 
@@ -46,7 +47,7 @@ def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "q
     """
     check_model(model)
     given = [names[0]] + [n for n, x in zip(names[1:], (qd, qdd)) if x is not None]
-    q = _tensor(names[0], q, model, model.nq)
+    q = _tensor(names[0], q, model, model.nq, configuration=True)
     qd = torch.zeros_like(q) if qd is None else _tensor(names[1], qd, model, model.nv)
     qdd = torch.zeros_like(qd) if qdd is None else _tensor(names[2], qdd, model, model.nv)
     try:
@@ -102,8 +103,17 @@ def check_model(model) -> None:
     from .model import Model
 
     if not isinstance(model, Model):
-        hint = "; call module.model() for the Model it holds" if hasattr(model, "model") else ""
-        raise TypeError(f"model must be a torchcmtm.Model, got {type(model).__name__}{hint}")
+        kind = type(model)
+        hint = ""
+        if hasattr(model, "model"):
+            hint = "; call module.model() for the Model it holds"
+        elif kind.__module__.split(".")[0] == "pinocchio":
+            hint = "; convert a Pinocchio model with torchcmtm.Model.from_pinocchio(pm)"
+        elif isinstance(model, (str, os.PathLike)):
+            hint = "; load a URDF with torchcmtm.Model.from_urdf(path)"
+        own = kind.__module__ == "builtins" or kind.__module__.startswith("torchcmtm")
+        name = kind.__name__ if own else f"{kind.__module__}.{kind.__qualname__}"
+        raise TypeError(f"model must be a torchcmtm.Model, got {name}{hint}")
 
 
 def as_index(name: str, x, n: int, of: str = "items") -> int:
@@ -123,7 +133,9 @@ def as_index(name: str, x, n: int, of: str = "items") -> int:
     return i % n
 
 
-def _tensor(name: str, x, model, n: int) -> Tensor:
+def _tensor(name: str, x, model, n: int, configuration: bool = False) -> Tensor:
+    """``x`` checked as a (*B, n) tensor of the model's dtype and device; a
+    ``configuration`` of Pinocchio's size gets a hint at ``Model.q_from_pinocchio``."""
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor of shape (*B, {n}), got {type(x).__name__}")
     if x.dtype != model.dtype:
@@ -132,8 +144,13 @@ def _tensor(name: str, x, model, n: int) -> Tensor:
     if x.device != model.device:
         raise TypeError(f"{name} is on {x.device}, but the model is on {model.device}")
     if x.ndim < 1 or x.shape[-1] != n:
+        hint = ""
+        if configuration and x.ndim and x.shape[-1] == model._nq_pinocchio():
+            hint = ("; that is the size of Pinocchio's configuration (quaternions, cos/sin "
+                    "of continuous joints): model.q_from_pinocchio(q) converts it to rotation "
+                    "vectors and angles")
         raise ValueError(f"{name} must have shape (*B, {n}) for model {model.name!r}, "
-                         f"got {tuple(x.shape)}")
+                         f"got {tuple(x.shape)}{hint}")
     check_values(name, x)
     return x
 

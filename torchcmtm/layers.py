@@ -120,6 +120,24 @@ def _robot(model: Model | ModelModule) -> ModelModule:
                     f"{type(model).__name__}")
 
 
+def _model_for(robot: ModelModule, **inputs) -> Model:
+    """``robot.model()``, after checking the dtype and device of the tensor ``inputs``
+    against it: a layer holds its own copy of the model, which ``layer.to(...)`` converts
+    (converting the Model the layer was built from does not)."""
+    model = robot.model()
+    for name, x in inputs.items():
+        if isinstance(x, Tensor) and (x.dtype != model.dtype or x.device != model.device):
+            fixes = []
+            if x.dtype != model.dtype:
+                fixes.append(f"layer.to({x.dtype})")
+            if x.device != model.device:
+                fixes.append(f"layer.to({str(x.device)!r})")
+            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the layer's model "
+                            f"has {model.dtype} on {model.device}; convert the layer "
+                            f"({' and '.join(fixes)}) or {name}")
+    return model
+
+
 def _check_coords(coords: str) -> str:
     if coords not in COORDS:
         raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
@@ -413,8 +431,9 @@ class InverseDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None):
-        return inverse_dynamics_ad(self.robot.model(), q, qd, qdd, self.gravity, f_ext,
-                                   self.coords, self.return_wrenches, self.analytical_grad)
+        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
+        return inverse_dynamics_ad(model, q, qd, qdd, self.gravity, f_ext, self.coords,
+                                   self.return_wrenches, self.analytical_grad)
 
     def extra_repr(self) -> str:
         return (f"coords={self.coords!r}, analytical_grad={self.analytical_grad}, "
@@ -438,7 +457,7 @@ class ForwardKinematics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None
                 ) -> Kinematics | FrameMotion:
-        model = self.robot.model()
+        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd)
         kin = forward_kinematics(model, q, qd, qdd)
         return kin if self.frames is None else frame_motion(model, kin, self.frames)
 
@@ -470,7 +489,7 @@ class TorqueJacobian(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None) -> Jacobian:
-        model = self.robot.model()
+        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
         if self.coords == "q":
             q, qd, qdd = _broadcast_state(model, q, qd, qdd)
             qd, qdd = velocity_from_qdot(model, q, qd, qdd)

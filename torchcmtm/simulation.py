@@ -58,6 +58,7 @@ from .layers import (
     _function_applies,
     _gravity_buffer,
     _gravity_tensor,
+    _model_for,
     _robot,
     _with_params,
 )
@@ -354,8 +355,9 @@ class ForwardDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
                 f_ext: Tensor | None = None) -> Tensor:
-        return forward_dynamics_ad(self.robot.model(), q, qd, tau, self.gravity, f_ext,
-                                   self.coords, self.analytical_grad)
+        model = _model_for(self.robot, q=q, qd=qd, tau=tau, f_ext=f_ext)
+        return forward_dynamics_ad(model, q, qd, tau, self.gravity, f_ext, self.coords,
+                                   self.analytical_grad)
 
     def extra_repr(self) -> str:
         return f"coords={self.coords!r}, analytical_grad={self.analytical_grad}"
