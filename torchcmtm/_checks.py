@@ -104,15 +104,16 @@ def check_model(model) -> None:
 
     if not isinstance(model, Model):
         kind = type(model)
+        module = getattr(kind, "__module__", None) or ""
         hint = ""
         if hasattr(model, "model"):
             hint = "; call module.model() for the Model it holds"
-        elif kind.__module__.split(".")[0] == "pinocchio":
+        elif module.split(".")[0] == "pinocchio":
             hint = "; convert a Pinocchio model with torchcmtm.Model.from_pinocchio(pm)"
         elif isinstance(model, (str, os.PathLike)):
             hint = "; load a URDF with torchcmtm.Model.from_urdf(path)"
-        own = kind.__module__ == "builtins" or kind.__module__.startswith("torchcmtm")
-        name = kind.__name__ if own else f"{kind.__module__}.{kind.__qualname__}"
+        own = module in ("", "builtins") or module.startswith("torchcmtm")
+        name = kind.__name__ if own else f"{module}.{kind.__qualname__}"
         raise TypeError(f"model must be a torchcmtm.Model, got {name}{hint}")
 
 
