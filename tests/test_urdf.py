@@ -307,6 +307,19 @@ def test_parser_notes_on_unread_elements_are_not_printed(capfd) -> None:
 
 # --------------------------------------------------------------------------- validation errors
 
+def placed(xyz: str) -> str:
+    """Two links joined by the default revolute joint with its origin at ``xyz`` (the text)."""
+    return two_links(joint("j", "a", "b", body=f'<origin xyz="{xyz}"/><axis xyz="0 0 1"/>{LIMIT}'))
+
+
+def limited(**limit: str) -> str:
+    """Two links joined by a z-axis revolute joint whose ``<limit>`` attributes (effort,
+    velocity 1, lower -1, upper 1) are overridden by ``limit``."""
+    attrs = " ".join(f'{k}="{v}"' for k, v in
+                     {"effort": "1", "velocity": "1", "lower": "-1", "upper": "1", **limit}.items())
+    return two_links(joint("j", "a", "b", body=f'<axis xyz="0 0 1"/><limit {attrs}/>'))
+
+
 INVALID = {
     "malformed": ("<robot name='r'><link name='a'></robot>", "malformed"),
     "not_robot": ("<model><link name='a'/></model>", "must be <robot>, found <model>"),
@@ -400,29 +413,15 @@ INVALID = {
         "joint 'j': limit lower=2.0 is greater than upper=1.0",
     ),
     # Python's float() reads these; URDF parsers in C++ (urdfdom) refuse them
-    "underscore_number": (
-        two_links(joint("j", "a", "b", body=f'<origin xyz="1_0 0 0"/><axis xyz="0 0 1"/>{LIMIT}')),
-        r"joint 'j': <origin xyz> must be decimal numbers, found '1_0 0 0'",
-    ),
+    "underscore_number": (placed("1_0 0 0"),
+                          r"joint 'j': <origin xyz> must be decimal numbers, found '1_0 0 0'"),
     "hex_inertia": (two_links(ixy="0x1"), r"link 'b': <inertia ixy> must be decimal numbers"),
     "arabic_digits": (robot(link("a", mass="\u0662\u0665")),
                       r"link 'a': <mass value> must be decimal numbers"),
-    "fullwidth_digit": (
-        two_links(joint("j", "a", "b",
-                        body=f'<origin xyz="\uff11 0 0"/><axis xyz="0 0 1"/>{LIMIT}')),
-        r"joint 'j': <origin xyz> must be decimal numbers",
-    ),
-    "no_break_space": (
-        two_links(joint("j", "a", "b",
-                        body=f'<origin xyz="1\u00a00 0"/><axis xyz="0 0 1"/>{LIMIT}')),
-        r"joint 'j': <origin xyz> must be decimal numbers",
-    ),
-    "limit_text": (
-        two_links(joint("j", "a", "b",
-                        body='<axis xyz="0 0 1"/><limit effort="1" velocity="1" lower="-1" '
-                             'upper="1 rad"/>')),
-        r"joint 'j': <limit upper> must be decimal numbers, found '1 rad'",
-    ),
+    "fullwidth_digit": (placed("\uff11 0 0"), r"joint 'j': <origin xyz> must be decimal numbers"),
+    "no_break_space": (placed("1\u00a00 0"), r"joint 'j': <origin xyz> must be decimal numbers"),
+    "limit_text": (limited(upper="1 rad"),
+                   r"joint 'j': <limit upper> must be decimal numbers, found '1 rad'"),
     "axis_without_xyz": (
         two_links(joint("j", "a", "b", body=f"<axis/>{LIMIT}")),
         "joint 'j': <axis> has no 'xyz' attribute",
@@ -435,18 +434,9 @@ INVALID = {
         two_links(joint("j", "a", "b", "prismatic", body='<axis xyz="0 0 1"/>')),
         r"joint 'j': a prismatic joint needs a <limit> element \(URDF specification\)$",
     ),
-    "negative_velocity_limit": (
-        two_links(joint("j", "a", "b",
-                        body='<axis xyz="0 0 1"/><limit effort="1" velocity="-2" lower="0" '
-                             'upper="1"/>')),
-        r"joint 'j': limit velocity=-2.0 must be >= 0",
-    ),
-    "negative_effort_limit": (
-        two_links(joint("j", "a", "b",
-                        body='<axis xyz="0 0 1"/><limit effort="-1" velocity="2" lower="0" '
-                             'upper="1"/>')),
-        r"joint 'j': limit effort=-1.0 must be >= 0",
-    ),
+    "negative_velocity_limit": (limited(velocity="-2"),
+                                r"joint 'j': limit velocity=-2.0 must be >= 0"),
+    "negative_effort_limit": (limited(effort="-1"), r"joint 'j': limit effort=-1.0 must be >= 0"),
 }
 
 
