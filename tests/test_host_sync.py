@@ -9,6 +9,10 @@ call of each public function and layer, after caches are warm (a
 Synchronisations inside an operator (e.g. the error check of ``torch.linalg.solve``, which the
 library does not call) are not seen here; on a GPU, ``torch.cuda.set_sync_debug_mode`` sees
 them too.
+
+The same calls also run on a model on the ``meta`` device (tensors without data): there a
+CPU tensor meeting the model's tensors, or a read of tensor data, raises, in cold calls
+too, so a machine without a GPU checks that nothing is tied to the CPU.
 """
 
 from __future__ import annotations
@@ -119,6 +123,25 @@ def test_warm_calls_make_no_host_transfers(name):
     with traffic:
         call()
     assert not traffic.calls, dict(traffic.calls)
+
+
+def _tensors(out) -> list[torch.Tensor]:
+    """The tensors of a result (a tensor or nested tuples of them, NamedTuples included)."""
+    if isinstance(out, torch.Tensor):
+        return [out]
+    return [x for part in out for x in _tensors(part)]
+
+
+META_CASES = _cases(MODEL.to(device="meta"))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name):
+    expected = [(x.shape, x.dtype) for x in _tensors(CASES[name]())]
+    for _ in range(2):                        # the first call fills that device's caches
+        out = _tensors(META_CASES[name]())
+        assert [(x.shape, x.dtype) for x in out] == expected
+        assert {x.device.type for x in out} == {"meta"}
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
