@@ -655,7 +655,8 @@ def worst_ratio(m: dict) -> float:
 
 
 def describe(m: dict) -> str:
-    return (f"ratio {worst_ratio(m):.4f} (<1: met); "
+    r = worst_ratio(m)
+    return (f"worst value/limit {r:.4f} ({'all met' if r < 1 else 'not all met'}); "
             f"waypoint {max(m['waypoint_errors_m']) * 1e3:.3f} mm, "
             f"|tau_1k| {m['tau1_max_abs']:.4f} (|tau_1| {m['tau1_max_norm']:.4f}) N m, "
             f"|tau_2..5| {max(m['tau_max_abs_per_joint'][1:]):.3f} N m, "
