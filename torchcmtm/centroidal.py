@@ -48,7 +48,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_state, check_positive, constant_tensor
+from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
 from .dynamics import world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
@@ -129,8 +129,9 @@ class _Parts(NamedTuple):
 
 def _check_total_mass(model: Model) -> None:
     """Under :func:`~torchcmtm.check_finite`, ValueError unless the total mass is positive
-    (the centre of mass divides by it)."""
-    check_positive(f"the total mass of {model.name!r}", model.mass.sum(-1))
+    (the centre of mass divides by it); the sum is formed only then."""
+    if _CHECK_FINITE[0]:
+        check_positive(f"the total mass of {model.name!r}", model.mass.sum(-1))
 
 
 def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
