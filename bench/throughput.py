@@ -55,7 +55,9 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +130,17 @@ def func_jacobian(model, kind: str, tau_fn=None):
     return run
 
 
+def adam_urdf(path: Path) -> str:
+    """The URDF at ``path`` with an explicit identity ``<origin/>`` in every ``<inertial>``
+    that has none: the URDF default, which adam-robotics' parser does not apply (it fails on
+    talos_reduced's links without one); the model is unchanged."""
+    root = ET.parse(path).getroot()
+    for inertial in root.iter("inertial"):
+        if inertial.find("origin") is None:
+            ET.SubElement(inertial, "origin", xyz="0 0 0", rpy="0 0 0")
+    return ET.tostring(root, encoding="unicode")
+
+
 class AdamTorques:
     """Joint torques of one sample by adam-robotics' PyTorch backend, in torchcmtm's state
     layout: ``M(q) [a_base; qdd] + h(q, nu)`` of its floating-base model with body-fixed
@@ -141,8 +154,11 @@ class AdamTorques:
         rel, self.floating = ROBOT_FILES[robot]
         joints = [pm.names[i] for i in range(1, pm.njoints) if pm.joints[i].nv == 1]
         gravity = torch.tensor((*torchcmtm.dynamics.GRAVITY, 0.0, 0.0, 0.0), dtype=model.dtype)
-        self.kd = KinDynComputationsBatch(str(robots_dir() / rel), joints, device=model.device,
-                                          dtype=model.dtype, gravity=gravity.to(model.device))
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / Path(rel).name
+            path.write_text(adam_urdf(robots_dir() / rel))
+            self.kd = KinDynComputationsBatch(str(path), joints, device=model.device,
+                                              dtype=model.dtype, gravity=gravity.to(model.device))
         self.kd.set_frame_velocity_representation(Representations.BODY_FIXED_REPRESENTATION)
 
     def __call__(self, q, qd, qdd):
