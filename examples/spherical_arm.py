@@ -649,14 +649,16 @@ def evaluate(model: tc.Model, t: Tensor, q: Tensor, qd: Tensor, qdd: Tensor) -> 
 
 
 def worst_ratio(m: dict) -> float:
-    """Largest of value / limit over the constraints (``D_MIN / d`` for distances): < 1: met."""
-    return max(max(m["waypoint_errors_m"]) / WAYPOINT_TOL, *m["worst_torque_ratio_per_joint"],
-               D_MIN / max(m["min_distance_m"], 1e-12))
+    """Largest of value / limit over the constraints (``D_MIN / d`` for distances), below 1
+    when all are met (the verdicts are ``m["constraints_met"]``); inf if any is NaN."""
+    ratios = [*(e / WAYPOINT_TOL for e in m["waypoint_errors_m"]),
+              *m["worst_torque_ratio_per_joint"], D_MIN / max(m["min_distance_m"], 1e-12)]
+    return math.inf if any(math.isnan(r) for r in ratios) else max(ratios)
 
 
 def describe(m: dict) -> str:
-    r = worst_ratio(m)
-    return (f"worst value/limit {r:.4f} ({'all met' if r < 1 else 'not all met'}); "
+    verdict = "all met" if m["all_constraints_met"] else "not all met"
+    return (f"worst value/limit {worst_ratio(m):.4f} ({verdict}); "
             f"waypoint {max(m['waypoint_errors_m']) * 1e3:.3f} mm, "
             f"|tau_1k| {m['tau1_max_abs']:.4f} (|tau_1| {m['tau1_max_norm']:.4f}) N m, "
             f"|tau_2..5| {max(m['tau_max_abs_per_joint'][1:]):.3f} N m, "

@@ -10,9 +10,15 @@ Synchronisations inside an operator (e.g. the error check of ``torch.linalg.solv
 library does not call) are not seen here; on a GPU, ``torch.cuda.set_sync_debug_mode`` sees
 them too.
 
-The same calls also run on a model on the ``meta`` device (tensors without data): there a
-CPU tensor meeting the model's tensors, or a read of tensor data, raises, in cold calls
-too, so a machine without a GPU checks that nothing is tied to the CPU.
+The probe also records factory functions (``zeros``, ``eye``, ``arange``, ...) called without
+a device, which would make CPU tensors next to a GPU model.
+
+The same calls also run, cold and warm, on a model on the ``meta`` device (tensors without
+data).  There a read of tensor data raises, and so does a CPU tensor combined elementwise,
+concatenated, stacked or index-added with the model's tensors, in cold calls too.  Meta
+kernels do not check the devices of every operator (matrix products, ``gather`` and
+``index_select`` with a CPU operand pass), so this is a partial check of what a GPU run
+checks fully.
 """
 
 from __future__ import annotations
@@ -32,6 +38,9 @@ F64 = torch.float64
 # (``to`` with a device, ``cuda``)
 WATCHED = {"item", "tolist", "__bool__", "__int__", "__float__", "__index__", "numpy", "cpu",
            "nonzero", "tensor", "as_tensor", "cuda"}
+# factory functions, which make CPU tensors unless given a device
+FACTORIES = {"zeros", "ones", "eye", "arange", "full", "empty", "empty_strided", "linspace",
+             "rand", "randn", "randint", "scalar_tensor"}
 
 
 def _moves(name: str, args, kwargs) -> bool:
@@ -49,7 +58,8 @@ class HostTraffic(TorchFunctionMode):
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         name, kwargs = getattr(func, "__name__", ""), kwargs or {}
-        if name in WATCHED or _moves(name, args, kwargs):
+        if (name in WATCHED or _moves(name, args, kwargs)
+                or (name in FACTORIES and "device" not in kwargs)):
             lib = [f for f in traceback.extract_stack()[:-1] if "torchcmtm" in f.filename]
             self.calls[(name, f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}"
                         if lib else "test")] += 1
@@ -171,5 +181,7 @@ def test_the_probe_sees_conversions_and_host_reads():
         bool(x[0])
         x.to("cpu")
         x.to(torch.float32)
+        torch.zeros(3, dtype=torch.float64)
+        torch.eye(3, device=x.device)
     assert {name for name, _ in traffic.calls} == {"tensor", "as_tensor", "item", "tolist",
-                                                    "__bool__", "to"}
+                                                    "__bool__", "to", "zeros"}
