@@ -786,16 +786,12 @@ class ModelBuilder:
         if self._placement:
             raise ValueError("add_root: the root is already declared")
         # checked here also for a fixed root, whose inertia does not enter the model
-        self._body(f"add_root {link!r}", mass, com, inertia)
+        M = self._body(f"add_root {link!r}", mass, com, inertia)
         eye = torch.eye(3, dtype=torch.float64)
-        if floating:
-            # the world, a parent for the free joint only: a key that is not the root's
-            # name, removed again, so that it cannot collide with a link added later
-            world = "__world__" if link != "__world__" else "__world_of__world__"
-            self._placement[world] = (-1, eye, torch.zeros(3, dtype=torch.float64))
-            self.add_joint("root_joint", world, link, "free", mass=mass, com=com,
-                           inertia=inertia)
-            del self._placement[world]
+        if floating:                                    # a free joint from the world
+            self._append_joint("root_joint", link, JointType.FREE, False, -1, eye,
+                               torch.zeros(3, dtype=torch.float64), M,
+                               torch.zeros(3, dtype=torch.float64), None, None, None, None)
             return
         self._placement[link] = (-1, eye, torch.zeros(3, dtype=torch.float64))
         self._frames[link] = Frame(link, -1, eye, torch.zeros(3, dtype=torch.float64))
@@ -865,6 +861,15 @@ class ModelBuilder:
                 Ainv = torch.linalg.inv(A_matrix(R_tot, p_tot))
                 self._M[anc] = self._M[anc] + Ainv.T @ M @ Ainv
             return
+        self._append_joint(name, child, jt, type == "continuous", anc, R_tot, p_tot, M, ax,
+                           lo, hi, vlim, tlim)
+
+    def _append_joint(self, name: str, child: str, jt: JointType, continuous: bool, anc: int,
+                      R_tot: Tensor, p_tot: Tensor, M: Tensor, ax: Tensor, lo, hi, vlim,
+                      tlim) -> None:
+        """Append a checked moving joint and its link ``child``: parent link index ``anc``
+        (-1: the world), placement ``(R_tot, p_tot)`` in that link's frame, spatial inertia
+        ``M``, axis ``ax`` (1-DoF joints) and limits (None: unbounded)."""
         idx = len(self._names)
         self._names.append(name)
         self._links.append(child)
@@ -873,7 +878,7 @@ class ModelBuilder:
         self._axes.append(ax)
         self._R.append(R_tot)
         self._p.append(p_tot)
-        self._cont.append(type == "continuous")
+        self._cont.append(continuous)
         self._M.append(M)
         nv = NV_OF[jt]
         bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC)
