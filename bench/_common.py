@@ -40,14 +40,15 @@ def synchronizer(device: torch.device | str) -> Callable[[], None]:
     return lambda: None
 
 
-def first_call(fn: Callable[[], object], device: torch.device | str = "cpu") -> float:
-    """Seconds of one call of ``fn``."""
+def first_call(fn: Callable[[], object], device: torch.device | str = "cpu"
+               ) -> tuple[float, object]:
+    """Seconds of one call of ``fn``, and its result."""
     sync = synchronizer(device)
     sync()
     t0 = time.perf_counter()
-    fn()
+    out = fn()
     sync()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, out
 
 
 def interleaved(fns: dict, first: dict, budget_s: float, device: torch.device | str = "cpu"

@@ -48,7 +48,7 @@ def run(robots, batch: int, budget: float) -> list[dict]:
             row = {"robot": robot, "nv": model.nv, "batch": batch, "method": method}
             fn = make_callable(method, model, pm, q, qd, qdd, {}, batch)
             if method.startswith("compiled"):
-                row["compile_s"] = first_call(fn, "cpu")
+                row["compile_s"], _ = first_call(fn, "cpu")
                 row["max_abs_diff"] = compiled_difference(fn, model, q, qd, qdd)
             fns[k] = fn
             here.append(row)

@@ -25,7 +25,15 @@ import math
 import time
 
 import torch
-from _common import interleaved, machine_info, print_table, result_stem, save_results, set_threads
+from _common import (
+    first_call,
+    interleaved,
+    machine_info,
+    print_table,
+    result_stem,
+    save_results,
+    set_threads,
+)
 from conventional import ConventionalJacobian
 
 import torchcmtm
@@ -92,11 +100,8 @@ def run(ns, batches, budget_s: float) -> list[dict]:
             fns[n, "cmtm"] = functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd,
                                                rows=[0])
             fns[n, "conventional"] = functools.partial(ConventionalJacobian(model), q, qd, qdd)
-            t0 = time.perf_counter()
-            J_cmtm = fns[n, "cmtm"]()
-            t1 = time.perf_counter()
-            J_conv = fns[n, "conventional"]()
-            first[n, "cmtm"], first[n, "conventional"] = t1 - t0, time.perf_counter() - t1
+            first[n, "cmtm"], J_cmtm = first_call(fns[n, "cmtm"])
+            first[n, "conventional"], J_conv = first_call(fns[n, "conventional"])
             scale = max(float(x.abs().max()) for x in J_cmtm)
             err = max(float((a[..., :1, :] - b).abs().max()) for a, b in zip(J_conv, J_cmtm))
             assert err <= 1e-10 * max(scale, 1.0), \

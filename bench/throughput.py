@@ -326,11 +326,11 @@ def time_points(fns: dict, batch: int, budget_s: float, device) -> dict:
     first: dict = {}
     for k, fn in fns.items():
         try:
-            first[k] = first_call(fn, device)
+            first[k], _ = first_call(fn, device)
         except Exception as e:
             out[k] = f"failed: {type(e).__name__}: {str(e)[:300]}"
     for k in [k for k in first if first[k] > budget_s / 2]:   # one more call is the timing
-        t = first_call(fns[k], device)
+        t, _ = first_call(fns[k], device)
         out[k] = {"median_s": t, "min_s": t, "repeats": 1, "number": 1}
     out.update(interleaved({k: fns[k] for k in first if k not in out}, first, budget_s, device))
     for k, r in out.items():
@@ -391,7 +391,7 @@ def run_timings(args, device) -> list[dict]:
                             fn = make_callable(method, model, pm, q, qd, qdd, compiled_cache,
                                                chunk or B, robot=robot)
                             if method.startswith("compiled"):   # compile, time warm calls
-                                row["compile_s"] = first_call(fn, device)
+                                row["compile_s"], _ = first_call(fn, device)
                                 row["max_abs_diff"] = compiled_difference(fn, model, q, qd,
                                                                           qdd)
                             fns[len(here)] = fn
