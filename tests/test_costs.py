@@ -267,6 +267,28 @@ def test_nan_points_and_bounds_are_not_read_as_valid():
     assert torch.equal(g, torch.zeros_like(g))
 
 
+def test_check_finite_covers_every_penalty_input():
+    """NaN values propagate as NaN; under check_finite every penalty refuses them by name, as
+    distances does for points."""
+    import torchcmtm as tc
+
+    x = _t([0.5, float("nan")])
+    p = _t([[0.0, float("inf"), 0.0]])
+    assert math.isnan(limit_penalty(x, 0.0, 1.0).item())
+    assert math.isnan(max_violation(x, 0.0, 1.0).item())
+    assert math.isinf(waypoint_penalty(p, _t([0.0, 0.0, 0.0])).item())
+    with tc.check_finite():
+        with pytest.raises(ValueError, match="x contains NaN or Inf"):
+            limit_penalty(x, 0.0, 1.0)
+        with pytest.raises(ValueError, match="x contains NaN or Inf"):
+            max_violation(x, 0.0, 1.0)
+        with pytest.raises(ValueError, match="p contains NaN or Inf"):
+            waypoint_penalty(p, _t([0.0, 0.0, 0.0]))
+        with pytest.raises(ValueError, match="target contains NaN or Inf"):
+            waypoint_penalty(p[:, [0, 0, 2]], _t([0.0, float("-inf"), 0.0]))
+        assert limit_penalty(_t([0.5, 2.0]), 0.0, 1.0).item() == 1.0
+
+
 def test_nonadjacent_pairs_takes_numpy_integers():
     import numpy as np
 

@@ -517,3 +517,75 @@ def test_float32_times_at_the_interval_end_on_a_float64_trajectory():
     assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, want))
     with pytest.raises(ValueError, match="supported interval"):
         traj(torch.tensor([0.61], dtype=torch.float32))
+
+
+@pytest.mark.parametrize("t0, spacing, n_basis", [(100.0, 0.01, 10), (3600.0, 0.05, 10),
+                                                  (1.7e9, 0.1, 11)],
+                         ids=["t0=100", "t0=3600", "unix_time"])
+def test_interval_end_far_from_zero_is_accepted(t0, spacing, n_basis):
+    """Far from 0 the end time carries the rounding of its own magnitude (4.8e-7 segments past
+    the end at t0 = 1.7e9): accepted, and evaluated there; a clear outlier is still refused."""
+    _, t_end = bspline_support(n_basis, 4, t0, spacing)
+    b = bspline_basis([t_end], n_basis, 4, t0, spacing)
+    assert abs(float(b.sum()) - 1.0) < 1e-12 and float(b.min()) >= 0.0
+    traj = BSplineTrajectory.with_rest_ends(n_basis, 2, t0=t0, spacing=spacing)
+    q, _, _ = traj(torch.linspace(t0, t_end, 7, dtype=F64))
+    assert q.shape == (7, 2)
+    with pytest.raises(ValueError, match="supported interval"):
+        bspline_basis([t_end + 0.01 * spacing], n_basis, 4, t0, spacing)
+
+
+def test_float32_times_fit_and_keep_their_time_derivative():
+    """fit takes the float32 times the forward takes (0.6f is past 0.6 by 2.4e-8), and at such
+    rounded ends d q / d t is still qd (the end clamp applies to the values only)."""
+    traj = BSplineTrajectory(10, 2, init=torch.randn(10, 2, generator=_gen(3), dtype=F64))
+    t32 = torch.linspace(0.0, 0.6, 7, dtype=torch.float32)
+    q_ref, _, _ = traj(t32)
+    fitted = BSplineTrajectory(10, 2).fit(t32, q_ref)
+    assert torch.allclose(fitted(t32)[0], q_ref, rtol=0, atol=1e-12)
+    for t0 in (0.0, 0.7):
+        traj = BSplineTrajectory(10, 1, t0=t0, init=torch.randn(10, 1, generator=_gen(4),
+                                                               dtype=F64))
+        t = torch.tensor([traj.t0, traj.t_end], dtype=torch.float32).requires_grad_(True)
+        q, qd, _ = traj(t)
+        (dq_dt,) = torch.autograd.grad(q.sum(), t)
+        assert torch.allclose(dq_dt.double(), qd[:, 0], rtol=1e-5, atol=1e-5), (dq_dt, qd)
+
+
+def test_numpy_float32_times_keep_their_precision():
+    """A NumPy float32 array is checked at float32 precision, as the same torch tensor is."""
+    np = pytest.importorskip("numpy")
+    t = np.linspace(0.0, 0.6, 4, dtype=np.float32)
+    traj = BSplineTrajectory(10, 1, init=torch.randn(10, 1, generator=_gen(5), dtype=F64))
+    got, want = traj(t), traj(torch.from_numpy(t))
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    assert torch.equal(bspline_basis(t, 10), bspline_basis(torch.from_numpy(t), 10))
+    with pytest.raises(TypeError, match="t must hold real sample times"):
+        bspline_basis(np.array(["0.1"]), 10)
+
+
+def test_coarse_time_dtypes_do_not_extrapolate_whole_segments():
+    """The rounding allowance is at most half a segment: float16 t = 2.113 on [0, 2] (1.1
+    segments out) is refused, where 64 float16 ulps of 20 segments would have allowed 1.25."""
+    t = torch.tensor([2.113], dtype=torch.float16)
+    with pytest.raises(ValueError, match="supported interval"):
+        bspline_basis(t, 24, 4, 0.0, 0.1)
+    ok = bspline_basis(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float16), 24, 4, 0.0, 0.1)
+    assert torch.allclose(ok.sum(-1).double(), torch.ones(3, dtype=F64), atol=1e-2)
+
+
+@pytest.mark.parametrize("spacing", [0.01, 0.001])
+def test_contradictory_derivative_constraints_are_refused_at_small_spacing(spacing):
+    """qdd(0) = 1 and qdd(0) = 1.001 cannot both hold; at spacing 0.001 the equilibrated rows'
+    residual (5e-10) was below the absolute threshold 1e-9 and the pair was accepted."""
+    with pytest.raises(ValueError, match="inconsistent"):
+        BSplineTrajectory(24, 1, spacing=spacing, constraints=[(0.0, 2, 1.0), (0.0, 2, 1.001)])
+    traj = BSplineTrajectory.with_rest_ends(
+        24, 1, spacing=spacing, constraints=[(0.0, 2, 0.0), (0.0, 0, 0.3), (0.0, 1, 0.0)])
+    rows = traj.constraint_matrix.norm(dim=1, keepdim=True)     # like spacing**-order
+    assert float((traj.constraint_residual().detach() / rows).abs().max()) < 1e-15  # repeats
+
+
+def test_with_rest_ends_checks_its_constraints_argument():
+    with pytest.raises(TypeError, match="constraints must be a sequence, got None"):
+        BSplineTrajectory.with_rest_ends(10, 1, constraints=None)

@@ -8,7 +8,9 @@ Every penalty returns a scalar (sum over all elements) with ``reduction="sum"`` 
 unreduced per-element tensor with ``reduction="none"``.  For tensors on an accelerator no
 function synchronises with the host: validations that need tensor values run only for Python
 numbers and CPU tensors, and Python numbers enter the arithmetic as scalars.  Pass ``pairs`` as
-an int64 tensor on the points' device to avoid a host-to-device copy per call.
+an int64 tensor on the points' device to avoid a host-to-device copy per call.  NaN points and
+values propagate as NaN; under :func:`~torchcmtm.check_finite` NaN or Inf in them raise
+(``x``, ``p``, a tensor ``target``, ``points``), which reads their values.
 """
 
 from __future__ import annotations
@@ -108,7 +110,10 @@ def waypoint_penalty(
     """
     _check_reduction(reduction)
     p = _check_floating("p", p, 1)
+    check_values("p", p)
     target = _as_operand("target", target, p, p.shape)
+    if isinstance(target, Tensor):
+        check_values("target", target)
     w = _as_operand("weight", weight, p, p.shape[:-1])
     _check_nonnegative("weight", weight)
     return _reduce(w * (p - target).square().sum(dim=-1), reduction)
@@ -156,6 +161,7 @@ def limit_penalty(
     """
     _check_reduction(reduction)
     x = _check_floating("x", x)
+    check_values("x", x)
     lo, hi = _bounds(x, lower, upper)
     w = _as_operand("weight", weight, x, x.shape)
     _check_nonnegative("weight", weight)
@@ -170,6 +176,7 @@ def max_violation(x: Tensor, lower: Bound = None, upper: Bound = None) -> Tensor
     optimisation progress.  Shapes and bounds as in :func:`limit_penalty`.
     """
     x = _check_floating("x", x)
+    check_values("x", x)
     lo, hi = _bounds(x, lower, upper)
     over, under = _violations(x, lo, hi)
     worst = torch.maximum(over, under).reshape(-1)

@@ -88,8 +88,15 @@ def _local_coefficients(degree: int, derivative: int) -> tuple[tuple[float, ...]
 
 
 def _as_time_vector(t: ArrayLike) -> Tensor:
+    """``t`` as a 1-d floating tensor: tensors as given, NumPy floating arrays in their own
+    dtype (copied), other sequences and numbers as float64."""
     if not isinstance(t, Tensor):
-        t = torch.as_tensor(np.asarray(t, dtype=np.float64))
+        arr = np.asarray(t)
+        if arr.dtype.kind in "iuO":
+            arr = arr.astype(np.float64)
+        elif arr.dtype.kind != "f":
+            raise TypeError(f"t must hold real sample times, got dtype {arr.dtype}")
+        t = torch.tensor(arr)
     if not t.is_floating_point():
         raise TypeError(f"t must be a floating-point tensor, got dtype {t.dtype}")
     if t.ndim != 1:
@@ -97,18 +104,56 @@ def _as_time_vector(t: ArrayLike) -> Tensor:
     return t
 
 
+def _interval_tolerance(eps: float, n_seg: int, t0: float, spacing: float) -> float:
+    """Rounding allowed at the ends of ``[t0, t0 + n_seg * spacing]``, in segments: 64 ulps
+    (``eps`` the dtype's machine epsilon) of the largest of the segment count and the
+    interval's times measured in segments (``t`` far from 0 carries the rounding of its own
+    magnitude), at most half a segment (dtypes too coarse to resolve the knots)."""
+    t_end = t0 + n_seg * spacing
+    scale = max(1.0, float(n_seg), max(abs(t0), abs(t_end)) / spacing)
+    return min(64.0 * eps * scale, 0.5)
+
+
 def _check_interval(t: Tensor, n_seg: int, t0: float, spacing: float) -> None:
-    """ValueError unless every ``t`` lies in ``[t0, t0 + n_seg * spacing]`` up to a few
-    ulps of ``t``'s own dtype (one host sync on accelerators)."""
-    xd = (t.detach() - float(t0)) / float(spacing)
-    tol = 64.0 * torch.finfo(t.dtype).eps * max(1.0, float(n_seg))
+    """ValueError unless every ``t`` lies in ``[t0, t0 + n_seg * spacing]`` up to the
+    rounding of ``t``'s own dtype (:func:`_interval_tolerance`; one host sync on
+    accelerators)."""
+    t0, spacing = float(t0), float(spacing)
+    xd = (t.detach() - t0) / spacing
+    tol = _interval_tolerance(torch.finfo(t.dtype).eps, n_seg, t0, spacing)
     if bool(((xd < -tol) | (xd > n_seg + tol) | ~torch.isfinite(xd)).any()):
-        t_end = float(t0) + n_seg * float(spacing)
+        t_end = t0 + n_seg * spacing
         raise ValueError(
-            f"t must lie in the supported interval [{float(t0)}, {t_end}] "
-            f"(t0 + (n_basis - degree) * spacing); got values in "
-            f"[{float(t.detach().min())}, {float(t.detach().max())}]"
+            f"t must lie in the supported interval [{t0!r}, {t_end!r}] "
+            f"(t0 + (n_basis - degree) * spacing) up to {tol:.2g} segments of rounding; got "
+            f"values in [{t.detach().min().item()!r}, {t.detach().max().item()!r}] "
+            f"({t.dtype})"
         )
+
+
+def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, derivative: int
+           ) -> Tensor:
+    """Unchecked core of :func:`bspline_basis`.  Times within the rounding tolerance
+    outside the interval are evaluated at its nearest end, with ``d/dt`` kept (the clamp is
+    applied to the values only)."""
+    n_seg = n_basis - degree
+    x = (t - float(t0)) / float(spacing)
+    x = x + (x.detach().clamp(0, n_seg) - x.detach())
+    out = t.new_zeros(t.shape[0], n_basis)
+    if derivative > degree:
+        return out
+    seg = torch.floor(x.detach()).clamp(0, n_seg - 1)
+    u = x - seg
+    n_pow = degree + 1 - derivative
+    powers = [torch.ones_like(u)]
+    for _ in range(n_pow - 1):
+        powers.append(powers[-1] * u)
+    coeff = torch.tensor(_local_coefficients(degree, derivative), dtype=t.dtype, device=t.device)
+    local = torch.stack(powers, dim=-1) @ coeff.T
+    if derivative:
+        local = local * float(spacing) ** (-derivative)
+    cols = seg.long()[:, None] + torch.arange(degree + 1, device=t.device)
+    return out.scatter(1, cols, local)
 
 
 def bspline_basis(
@@ -124,7 +169,9 @@ def bspline_basis(
     Args:
         t: sample times, shape ``(T,)`` (floating point; sequences become float64).  Every
             entry must lie in the supported interval ``[t0, t0 + (n_basis - degree) * spacing]``
-            (up to a few ulps of rounding); ``t = t_end`` belongs to the last segment.
+            up to the rounding of ``t``'s dtype (64 ulps of the interval's times in segments,
+            at most half a segment), and such rounded times are evaluated at the nearest end
+            (with their time derivative kept); ``t = t_end`` belongs to the last segment.
         n_basis: number of bases (``> degree``).
         degree: polynomial degree ``p >= 1`` (4: quartic, C^3 trajectories).
         t0: start of the supported interval.
@@ -143,25 +190,15 @@ def bspline_basis(
     _check_layout(n_basis, degree, t0, spacing)
     derivative = check_int("derivative", derivative, 0)
     t = _as_time_vector(t)
-    n_seg = n_basis - degree
-    _check_interval(t, n_seg, t0, spacing)
-    x = (t - float(t0)) / float(spacing)
-    xd = x.detach()
-    out = t.new_zeros(t.shape[0], n_basis)
-    if derivative > degree:
-        return out
-    seg = torch.floor(xd).clamp(0, n_seg - 1)
-    u = x - seg
-    n_pow = degree + 1 - derivative
-    powers = [torch.ones_like(u)]
-    for _ in range(n_pow - 1):
-        powers.append(powers[-1] * u)
-    coeff = torch.tensor(_local_coefficients(degree, derivative), dtype=t.dtype, device=t.device)
-    local = torch.stack(powers, dim=-1) @ coeff.T
-    if derivative:
-        local = local * float(spacing) ** (-derivative)
-    cols = seg.long()[:, None] + torch.arange(degree + 1, device=t.device)
-    return out.scatter(1, cols, local)
+    _check_interval(t, n_basis - degree, t0, spacing)
+    return _basis(t, n_basis, degree, t0, spacing, derivative)
+
+
+def _check_sequence(name: str, x: Any) -> list:
+    """``x`` as a list; TypeError unless it is a sequence (not a string)."""
+    if not isinstance(x, Sequence) or isinstance(x, str):
+        raise TypeError(f"{name} must be a sequence, got {x!r}")
+    return list(x)
 
 
 def _as_float64(name: str, value: ArrayLike) -> Tensor:
@@ -231,11 +268,10 @@ class BSplineTrajectory(nn.Module):
         dim = check_int("dim", dim, 1)
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype}")
-        for arg, x in (("batch_shape", batch_shape), ("constraints", constraints)):
-            if not isinstance(x, Sequence) or isinstance(x, str):
-                raise TypeError(f"{arg} must be a sequence, got {x!r}")
+        _check_sequence("constraints", constraints)
         batch_shape = tuple(
-            check_int(f"batch_shape[{k}]", b, 0) for k, b in enumerate(batch_shape)
+            check_int(f"batch_shape[{k}]", b, 0)
+            for k, b in enumerate(_check_sequence("batch_shape", batch_shape))
         )
         self.n_basis, self.dim, self.degree = int(n_basis), dim, int(degree)
         self.t0, self.spacing = float(t0), float(spacing)
@@ -275,7 +311,7 @@ class BSplineTrajectory(nn.Module):
         """
         _t0, t_end = bspline_support(n_basis, degree, t0, spacing)
         rest = [(tc, order, 0.0) for tc in (_t0, t_end) for order in (1, 2)]
-        extra = list(kwargs.pop("constraints", ()))
+        extra = _check_sequence("constraints", kwargs.pop("constraints", ()))
         return cls(n_basis, dim, t0=t0, spacing=spacing, degree=degree,
                    constraints=rest + extra, **kwargs)
 
@@ -293,7 +329,9 @@ class BSplineTrajectory(nn.Module):
             if value is None or isinstance(value, (str, bytes, bool)):
                 raise TypeError(f"{name} value must be a float or an array of floats, "
                                 f"got {value!r}")
-            tol = 64.0 * np.finfo(np.float64).eps * max(1.0, abs(self.t_end), abs(self.t0))
+            n_seg = self.n_basis - self.degree
+            tol = self.spacing * _interval_tolerance(np.finfo(np.float64).eps, n_seg, self.t0,
+                                                     self.spacing)
             if not (self.t0 - tol <= t_c <= self.t_end + tol):
                 raise ValueError(
                     f"{name} time t_c={t_c} outside the supported interval "
@@ -312,9 +350,7 @@ class BSplineTrajectory(nn.Module):
                     f"got shape {tuple(value.shape)}"
                 )
             t_vec = torch.tensor([min(max(t_c, self.t0), self.t_end)], dtype=torch.float64)
-            rows.append(
-                bspline_basis(t_vec, self.n_basis, self.degree, self.t0, self.spacing, order)
-            )
+            rows.append(_basis(t_vec, self.n_basis, self.degree, self.t0, self.spacing, order))
             vals.append(value.expand(self.dim)[None])
         if not rows:
             return (
@@ -342,8 +378,11 @@ class BSplineTrajectory(nn.Module):
                 f"control points; no free parameter is left (need rank < n_basis)"
             )
         a_p = vh[:rank].T @ ((u[:, :rank].T @ vals) / s[:rank, None])
+        # relative to the magnitudes involved (unit rows: |C a_p| <= |a_p| column-wise), not
+        # to 1: the equilibrated values of derivative constraints scale like spacing**order
         resid = float((cmat @ a_p - vals).abs().max())
-        if resid > 1e-9 * max(1.0, float(vals.abs().max())):
+        size = max(float(vals.abs().max()), float(a_p.norm(dim=0).max()))
+        if resid > 1e-9 * size:
             raise ValueError(
                 f"constraints are inconsistent (over-determined): least-squares residual "
                 f"{resid:.3e} with {cmat.shape[0]} constraints of rank {rank}"
@@ -383,7 +422,9 @@ class BSplineTrajectory(nn.Module):
         dtype/device.  For a tensor ``t`` that does not require grad the result is cached
         (keyed on the tensor object and its version counter), so repeated forwards with the
         same sample times neither recompute the bases nor sync with the host; do not modify
-        the returned matrices in place.
+        the returned matrices in place.  Writes that bypass the version counter (through
+        ``t.data``, or to a NumPy array that ``t`` shares memory with) leave stale bases:
+        pass a new tensor instead.
         """
         t = _as_time_vector(t)
         dtype, device = self.a_p.dtype, self.a_p.device
@@ -392,16 +433,12 @@ class BSplineTrajectory(nn.Module):
         cached = self._cache is not None and self._cache[0] is t and self._cache[1:4] == key
         if cached and not t.requires_grad:
             return self._cache[4]
+        # checked at t's own precision: a float32 end time such as 0.6f (0.6000000238) is
+        # an end time, not past it, on a float64 trajectory
+        _check_interval(t, self.n_basis - self.degree, self.t0, self.spacing)
         tt = t.to(dtype=dtype, device=device)
-        if torch.finfo(t.dtype).eps > torch.finfo(dtype).eps:
-            # checked at t's own precision, then clamped: a float32 end time such as 0.6f
-            # (0.6000000238) must not fail the float64 check
-            _check_interval(t, self.n_basis - self.degree, self.t0, self.spacing)
-            tt = tt.clamp(self.t0, self.t_end)
-        b0, b1, b2 = (
-            bspline_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r) for r in range(3)
-        )
-        mats = (b0, b1, b2)
+        mats = tuple(_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r)
+                     for r in range(3))
         # not stored from inference mode: inference tensors could not be saved for backward
         if not t.requires_grad and not torch.is_inference_mode_enabled():
             self._cache = (t, *key, mats)
@@ -432,7 +469,9 @@ class BSplineTrajectory(nn.Module):
         The constraints stay satisfied exactly; with fewer samples than free parameters the
         minimum-norm ``z`` is taken.  Returns ``self``.
         """
-        t64 = _as_float64("t", _as_time_vector(t))
+        t = _as_time_vector(t)
+        _check_interval(t, self.n_basis - self.degree, self.t0, self.spacing)
+        t64 = _as_float64("t", t)
         q64 = _as_float64("q", q)
         if t64.shape[0] == 0:
             raise ValueError("fit: t must hold at least one sample time")
@@ -444,7 +483,7 @@ class BSplineTrajectory(nn.Module):
                 f"q must have shape (T, dim) = {core} or (*batch_shape, T, dim) = "
                 f"{self.batch_shape + core}, got shape {tuple(q64.shape)}"
             )
-        b0 = bspline_basis(t64, self.n_basis, self.degree, self.t0, self.spacing)
+        b0 = _basis(t64, self.n_basis, self.degree, self.t0, self.spacing, 0)
         a_p = self.a_p.detach().to(device="cpu", dtype=torch.float64)
         null = self.null_basis.detach().to(device="cpu", dtype=torch.float64)
         z = torch.linalg.pinv(b0 @ null) @ (q64 - b0 @ a_p)
