@@ -380,7 +380,7 @@ def test_layers_name_their_own_conversion(layer):
     model.to(dtype=torch.float32)            # converting the caller's model does not help
     with pytest.raises(TypeError, match=r"q has dtype torch\.float32 on cpu, but the layer's "
                                         r"model has torch\.float64 on cpu; convert the layer "
-                                        r"\(layer\.to\(torch\.float32\)\) or q"):
+                                        r"\(layer\.to\(torch\.float32\)\) or the inputs"):
         module(q, qd, qdd)
     module.to(torch.float32)
     module(q, qd, qdd)

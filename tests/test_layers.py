@@ -466,6 +466,67 @@ def test_bad_arguments():
         InverseDynamics(TREE)(torch.zeros(TREE.nq, dtype=torch.float32))
 
 
+def test_q_coordinate_jacobians_near_angle_two_pi_stay_at_rounding():
+    """At rotation angle 2 pi - 1e-4, where J_r is nearly singular, TorqueJacobian(coords="q")
+    and the wrench backward chain through the jet of the given rates: they equal plain
+    autograd to rounding (recovering qdot from psi instead lost digits: 5.6e-9 here)."""
+    axis = torch.tensor([0.48, -0.6, 0.64], dtype=F64)
+    q = torch.cat([(2 * torch.pi - 1e-4) * axis if i < 5 else torch.zeros(0, dtype=F64)
+                   for i in range(5)])
+    _, qd, qdd = state(CHAIN, seed=30)
+    ref = jacrev(InverseDynamics(CHAIN, coords="q", analytical_grad=False),
+                 argnums=(0, 1, 2))(q, qd, qdd)
+    J = TorqueJacobian(CHAIN, coords="q")(q, qd, qdd)
+    assert max(rel(a, b) for a, b in zip(J, ref)) < 1e-13
+    x = tuple(t.clone().requires_grad_() for t in (q, qd, qdd))
+    got, want = (grads(InverseDynamics(CHAIN, coords="q", return_wrenches=True,
+                                       analytical_grad=a), x) for a in (True, False))
+    assert max(rel(a, b) for a, b in zip(got, want)) < 1e-13
+
+
+def test_model_tensors_that_require_grad_but_are_not_learnable_warn():
+    """ModelModule copies them detached (no gradient would reach the caller's tensor)."""
+    model = TREE.replace(mass=TREE.mass.clone().requires_grad_())
+    with pytest.warns(UserWarning, match=r"model\.mass requires grad but is copied as a "
+                                         r"buffer.*learnable="):
+        layer = InverseDynamics(model)
+    assert not layer(*state(TREE, seed=31)).requires_grad
+    tau = InverseDynamics(ModelModule(model, learnable="mass"))(*state(TREE, seed=31))
+    assert tau.requires_grad                          # named learnable: no warning, a gradient
+
+
+def test_layer_dtype_messages_name_what_to_convert():
+    """Converting the layer is suggested only when all tensor inputs agree on a floating dtype;
+    otherwise the input that differs is named."""
+    q, qd, qdd = state(TREE, seed=32)
+    layer = InverseDynamics(TREE)
+    with pytest.raises(TypeError, match=r"f_ext has dtype torch\.float32 .*; convert f_ext "
+                                        r"to the model's dtype and device"):
+        layer(q, qd, qdd, randn(TREE.n_links, 6).float())
+    with pytest.raises(TypeError, match=r"q has dtype torch\.int64 .*; convert q to the "
+                                        r"model's dtype"):
+        layer(torch.zeros(TREE.nq, dtype=torch.int64))
+    with pytest.raises(TypeError, match=r"convert the layer \(layer\.to\(torch\.float32\)\) "
+                                        r"or the inputs"):
+        layer(q.float(), qd.float(), qdd.float())
+
+
+def test_layer_sharing_a_converted_model_module_names_its_gravity_buffer():
+    """Two layers share one ModelModule and only one is converted: the other's gravity buffer
+    no longer matches, and the error says which conversion is missing."""
+    robot = ModelModule(TREE)
+    layers = [make(robot) for make in (InverseDynamics, TorqueJacobian, tc.ForwardDynamics)]
+    layers[0].float()
+    x = tuple(t.float() for t in state(TREE, seed=33))
+    layers[0](*x)
+    for layer in layers[1:]:
+        with pytest.raises(TypeError, match=r"the layer's gravity buffer has dtype "
+                                            r"torch\.float64 .* convert this layer too"):
+            layer(*x)
+        layer.float()
+        layer(*x)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_to_cuda_matches_cpu():
     layer = InverseDynamics(TREE, return_wrenches=True)

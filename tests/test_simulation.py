@@ -392,8 +392,10 @@ def _energy(model, q, qd, g=9.81):
     return kinetic + model.mass.sum() * g * center_of_mass(model, q)[..., 2]
 
 
-def test_rollout_energy_of_a_double_pendulum_stays_bounded():
-    """Symplectic Euler keeps the energy error at O(dt); explicit Euler's grows far larger."""
+def test_rollout_energy_of_a_double_pendulum_over_one_swing():
+    """Over one swing the semi-implicit scheme's energy error stays below 0.6 % of m g l and
+    5x below explicit Euler's.  It is not symplectic where M depends on q (it updates the
+    velocity, not the momentum), so no bound over long times is claimed."""
     model = _double_pendulum()
     q0 = torch.tensor([[0.5, -0.3], [0.8, 0.3], [0.3, 0.6]], dtype=F64)
     qd0 = torch.tensor([[0.0, 0.0], [0.5, -0.5], [0.0, 1.0]], dtype=F64)
@@ -556,14 +558,16 @@ def test_integrate_names_v():
 TAU_BROADCAST = r"tau has batch shape \(3,\), which does not broadcast with the batch shape " \
     r"\(2,\) of the state"
 FD_CALLS = {
-    "forward_dynamics": lambda m, q, qd, tau: forward_dynamics(m, q, qd, tau),
-    "derivatives": lambda m, q, qd, tau: forward_dynamics_derivatives(m, q, qd, tau),
-    "derivatives_q": lambda m, q, qd, tau: forward_dynamics_derivatives(m, q, qd, tau,
-                                                                        coords="q"),
-    "ad": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau),
-    "ad_plain": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau, analytical_grad=False),
-    "ad_q": lambda m, q, qd, tau: forward_dynamics_ad(m, q, qd, tau, coords="q"),
-    "layer": lambda m, q, qd, tau: ForwardDynamics(m)(q, qd, tau),
+    "forward_dynamics": lambda m, q, qd, tau, **kw: forward_dynamics(m, q, qd, tau, **kw),
+    "derivatives": lambda m, q, qd, tau, **kw: forward_dynamics_derivatives(m, q, qd, tau, **kw),
+    "derivatives_q": lambda m, q, qd, tau, **kw: forward_dynamics_derivatives(
+        m, q, qd, tau, coords="q", **kw),
+    "ad": lambda m, q, qd, tau, **kw: forward_dynamics_ad(m, q, qd, tau, **kw),
+    "ad_plain": lambda m, q, qd, tau, **kw: forward_dynamics_ad(m, q, qd, tau,
+                                                                analytical_grad=False, **kw),
+    "ad_q": lambda m, q, qd, tau, **kw: forward_dynamics_ad(m, q, qd, tau, coords="q", **kw),
+    "layer": lambda m, q, qd, tau, gravity=(0.0, 0.0, -9.81), f_ext=None: ForwardDynamics(
+        m, gravity=gravity)(q, qd, tau, f_ext),
 }
 
 
@@ -575,6 +579,48 @@ def test_tau_batch_that_does_not_broadcast(call):
         FD_CALLS[call](model, q[:2], qd[:2], tau)
     out = FD_CALLS[call](model, q[:1], qd[:1], tau)                       # (1,) with (3,)
     assert (out if isinstance(out, torch.Tensor) else out.qdd).shape == (3, model.nv)
+
+
+@pytest.mark.parametrize("load", ["gravity", "f_ext"])
+@pytest.mark.parametrize("call", list(FD_CALLS))
+def test_loads_whose_batch_conflicts_with_the_torques(call, load):
+    """Gravity or f_ext that broadcast with the state but not with the torques' batch are
+    refused by name (the inverse dynamics alone sees only the state's batch)."""
+    model = rb.torch_model("ur5")
+    q, qd, tau = rb.random_state(model, 41, batch=(2,))
+    kwargs = {"gravity": dict(gravity=torch.zeros(3, 3, dtype=F64)),
+              "f_ext": dict(f_ext=torch.zeros(3, model.n_links, 6, dtype=F64))}[load]
+    with pytest.raises(ValueError, match=rf"{load} has batch shape \(3,\), which does not "
+                                         r"broadcast with the batch shape \(2,\)"):
+        FD_CALLS[call](model, q[0], qd[0], tau, **kwargs)
+
+
+def test_rollout_checks_its_loads_and_dt_before_any_step():
+    model, q0, qd0 = _pendulum_state()
+    no_steps = torch.zeros(0, 2, dtype=F64)
+    with pytest.raises(TypeError, match="gravity must be a tensor or a sequence of 3 numbers"):
+        rollout(model, q0, qd0, no_steps, 1e-2, gravity="down")
+    with pytest.raises(ValueError, match=r"gravity must have shape \(\*B, 3\)"):
+        rollout(model, q0, qd0, no_steps, 1e-2, gravity=[1.0, 2.0])
+    with pytest.raises(ValueError, match="f_ext must be a tensor of shape"):
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=0, f_ext=torch.zeros(3, dtype=F64))
+    with pytest.raises(ValueError, match="dt must be a positive finite number, got 1000"):
+        rollout(model, q0, qd0, no_steps, 10 ** 400)
+
+
+def test_forward_dynamics_layer_in_q_coordinates_near_angle_two_pi():
+    """qddot of the layer at rotation angle 2 pi - 1e-4 comes from the given qdot, not from
+    one recovered from psi: the round trip tau -> qddot stays at 1e-9 (6e-8 before)."""
+    model = rb.build_torch(rb.random_spec(["spherical", "revolute"], [-1, 0], seed=1,
+                                          n_frames=0))
+    axis = torch.tensor([0.48, -0.6, 0.64], dtype=F64)
+    q = torch.cat(((2 * math.pi - 1e-4) * axis, torch.tensor([0.3], dtype=F64)))
+    qdot = torch.tensor([0.3, -1.1, 0.7, 0.4], dtype=F64)
+    qddot = torch.tensor([0.2, 0.5, -0.4, 0.3], dtype=F64)
+    tau = inverse_dynamics(model, q, *velocity_from_qdot(model, q, qdot, qddot)).tau
+    for analytical in (True, False):
+        got = ForwardDynamics(model, coords="q", analytical_grad=analytical)(q, qdot, tau)
+        assert float((got - qddot).abs().max()) < 1e-9
 
 
 def test_rollout_tau_batch_that_does_not_broadcast():

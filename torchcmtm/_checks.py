@@ -220,7 +220,8 @@ def check_broadcast(name: str, shape: torch.Size, batch: torch.Size) -> None:
         torch.broadcast_shapes(shape, batch)
     except RuntimeError:
         raise ValueError(f"{name} has batch shape {tuple(shape)}, which does not broadcast "
-                         f"with the batch shape {tuple(batch)} of the state") from None
+                         f"with the batch shape {tuple(batch)} of the state, the model's "
+                         "parameters and the inputs checked before it") from None
 
 
 _SEQUENCES = SharedCache(64)

@@ -497,26 +497,37 @@ def _rate_jets(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor, second: boo
     return groups
 
 
-def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> list[_JetGroup]:
+def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, qdot: Tensor | None = None
+                ) -> list[_JetGroup]:
     """:func:`_rate_jets` of the library's state (qd = psi, qdd = psidot): the coordinate
-    rates ``qdot = J^{-1} psi``, ``qddot = J^{-1} (psidot - Jd qdot)`` recovered first."""
-    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1])
+    rates ``qdot = J^{-1} psi``, ``qddot = J^{-1} (psidot - Jd qdot)`` recovered first.
+
+    ``qdot`` (*B, nv), when the state came from known rates (``psi = J qdot``), is used
+    instead of ``J^{-1} psi``: near rotation angle 2 pi, where ``J_r`` becomes singular,
+    recovering it from psi loses digits (about 1e-12 relative at 1e-3 from 2 pi, 1e-10 at
+    1e-4), and only ``qddot`` is recovered.
+    """
+    extra = () if qdot is None else (qdot.shape[:-1],)
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], *extra)
     q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
-    qdot, qddot = qd, qdd
+    known = qdot is not None
+    qdot = qd if qdot is None else qdot.expand(batch + qdot.shape[-1:])
+    qddot = qdd
     for t, idx in model.rotvec_groups:                                  # idx (n, k)
         qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
         Jinv = so3_right_jacobian_inv(r)
-        rd = rot(Jinv, w)
+        rd = qdot[..., idx][..., -3:] if known else rot(Jinv, w)
         _, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
         rdd = rot(Jinv, wd - rot(Jrd, rd))
         if t == JointType.FREE:
             R = so3_exp(r)
-            pd = rot(R, psi[..., :3])
+            pd = qdot[..., idx][..., :3] if known else rot(R, psi[..., :3])
             pdd = rot(R, cross(w, psi[..., :3]) + psid[..., :3])
             rd, rdd = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
         flat = idx.flatten()
-        qdot = _with_columns(qdot, flat, rd.flatten(-2))
+        if not known:
+            qdot = _with_columns(qdot, flat, rd.flatten(-2))
         qddot = _with_columns(qddot, flat, rdd.flatten(-2))
     return _rate_jets(model, q, qdot, qddot)
 
@@ -540,7 +551,11 @@ def coordinate_jet(model: Model, q: Tensor, qd: Tensor, qdd: Tensor) -> Coordina
     library's state (qd = psi, qdd = psidot); qdot, qddot are recovered from them.
     """
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    groups = _jet_groups(model, q, qd, qdd)
+    return _coordinate_jet(_jet_groups(model, q, qd, qdd))
+
+
+def _coordinate_jet(groups: list[_JetGroup]) -> CoordinateJet | None:
+    """The :class:`CoordinateJet` of :func:`_rate_jets` groups (None if there are none)."""
     if not groups:
         return None
     weights = [(g.J, *_jet_weights(g)) for g in groups]

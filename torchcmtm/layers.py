@@ -7,15 +7,21 @@ ones named learnable, so ``.to(device, dtype)``, ``state_dict`` and optimisers j
 and each layer's ``forward`` is one call into the functional core.
 
 :class:`InverseDynamicsFunction` computes ``tau`` (and on request the joint wrenches
-``f_j^{p(j)}``) by :func:`~torchcmtm.inverse_dynamics` (eqs. 13, 38, 39); its backward is the
-vector-Jacobian product with the analytical Jacobians, ``d tau = K^T N`` (eqs. 39, 78) from
-:func:`~torchcmtm.torque_jacobian`, or ``N`` from :func:`~torchcmtm.joint_wrench_jacobian`
-when the wrenches are outputs too.  Gradients are always those of the tensors passed in, so
-they equal plain autograd's.
+``f_j^{p(j)}``) by :func:`~torchcmtm.inverse_dynamics` (eqs. 13, 38, 39); its backward is,
+for torques alone, the O(N) analytical vector-Jacobian product
+(:func:`~torchcmtm.torque_vjp`), and with the wrenches as outputs too the product with the
+analytical Jacobians ``[K^T N; N]`` (eqs. 39, 78) of
+:func:`~torchcmtm.joint_wrench_jacobian`.  Gradients are always those of the tensors passed
+in, so they equal plain autograd's, for rotation matrices ``R_off`` (see
+:class:`InverseDynamics`).  PyTorch's legacy batched gradients
+(``torch.autograd.grad(..., is_grads_batched=True)``,
+``torch.autograd.functional.jacobian(..., vectorize=True)``) cannot run the analytical
+backward; ``torch.func.vmap`` / ``jacrev`` can.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -27,10 +33,12 @@ from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
+    _coordinate_jet,
     _JetGroup,
     _needs_reverse_grad,
     _rate_jets,
     _theta_columns_to_q,
+    _to_q_coords,
     _velocities,
     _vjp_tangent,
     _vjp_to_q_coords,
@@ -65,7 +73,11 @@ class ModelModule(nn.Module):
     module never writes into ``model``.  Names, parents and joint types stay Python data.
 
     A learnable ``R_off`` is a plain 3x3 matrix: a gradient step moves it off SO(3), and a
-    learnable ``inertia`` is not kept positive definite; constrain them in the caller.
+    learnable ``inertia`` is not kept positive definite; constrain them in the caller (the
+    analytical backwards assume rotations, see :class:`InverseDynamics`).  A model tensor
+    that requires grad but is not named in ``learnable`` is copied detached, so gradients
+    do not reach it (a warning says so); the functions (:func:`inverse_dynamics_ad`, ...)
+    differentiate the model's own tensors.
     """
 
     def __init__(self, model: Model, learnable: Sequence[str] = ()):
@@ -86,6 +98,11 @@ class ModelModule(nn.Module):
         self._frames = tuple((f.name, f.link) for f in model.frames.values())
         for name in ("axis",) + _LIMITS:
             self.register_buffer(name, getattr(model, name).detach().clone())
+        ignored = [n for n in PARAMS if n not in learnable and getattr(model, n).requires_grad]
+        if ignored:
+            warnings.warn(f"ModelModule: model.{', model.'.join(ignored)} requires grad but "
+                          "is copied as a buffer, so no gradient reaches it; name it in "
+                          "learnable=... to make it a Parameter of the module", stacklevel=2)
         for name in PARAMS:
             t = getattr(model, name).detach().clone()
             if name in learnable:
@@ -120,21 +137,32 @@ def _robot(model: Model | ModelModule) -> ModelModule:
                     f"{type(model).__name__}")
 
 
-def _model_for(robot: ModelModule, **inputs) -> Model:
+def _model_for(robot: ModelModule, gravity: Tensor | None, **inputs) -> Model:
     """``robot.model()``, after checking the dtype and device of the tensor ``inputs``
     against it: a layer holds its own copy of the model, which ``layer.to(...)`` converts
-    (converting the Model the layer was built from does not)."""
+    (converting the Model the layer was built from does not).  Converting the layer is
+    suggested only when every tensor input agrees on a floating dtype and a device; else
+    the input that differs is named.  ``gravity`` is the layer's buffer, which can differ
+    from the model only when the model's :class:`ModelModule` is shared with a layer that
+    was converted alone."""
     model = robot.model()
-    for name, x in inputs.items():
-        if isinstance(x, Tensor) and (x.dtype != model.dtype or x.device != model.device):
-            fixes = []
-            if x.dtype != model.dtype:
-                fixes.append(f"layer.to({x.dtype})")
-            if x.device != model.device:
-                fixes.append(f"layer.to({str(x.device)!r})")
-            raise TypeError(f"{name} has dtype {x.dtype} on {x.device}, but the layer's model "
-                            f"has {model.dtype} on {model.device}; convert the layer "
-                            f"({' and '.join(fixes)}) or {name}")
+    tensors = {n: x for n, x in inputs.items() if isinstance(x, Tensor)}
+    for name, x in tensors.items():
+        if x.dtype == model.dtype and x.device == model.device:
+            continue
+        have = f"{name} has dtype {x.dtype} on {x.device}, but the layer's model has " \
+               f"{model.dtype} on {model.device}"
+        if x.is_floating_point() and all(y.dtype == x.dtype and y.device == x.device
+                                         for y in tensors.values()):
+            fixes = ([f"layer.to({x.dtype})"] if x.dtype != model.dtype else []) + \
+                    ([f"layer.to({str(x.device)!r})"] if x.device != model.device else [])
+            raise TypeError(f"{have}; convert the layer ({' and '.join(fixes)}) or the inputs")
+        raise TypeError(f"{have}; convert {name} to the model's dtype and device")
+    if gravity is not None and (gravity.dtype != model.dtype or gravity.device != model.device):
+        raise TypeError(f"the layer's gravity buffer has dtype {gravity.dtype} on "
+                        f"{gravity.device}, but its model has {model.dtype} on {model.device} "
+                        "(the layer shares its ModelModule with a layer that was converted "
+                        "alone); convert this layer too (layer.to(...))")
     return model
 
 
@@ -192,16 +220,40 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
     ``d theta``; the rotation-vector input varies it by ``d theta = J dq`` (the SE(3)/SO(3)
     right Jacobian of :func:`~torchcmtm.coordinate_jet`), so those columns are chained.
     """
-    psi, psid = (qd, qdd) if coords == "tangent" else velocity_from_qdot(model, q, qd, qdd)
-    if wrenches:
-        N = joint_wrench_jacobian(model, q, psi, psid, coords, gravity=gravity, f_ext=f_ext)
-        jac = [torch.cat((model.K_full.mT @ n.flatten(-3, -2), n.flatten(-3, -2)), dim=-2)
-               for n in N]
-    else:
-        jac = list(torque_jacobian(model, q, psi, psid, coords, gravity=gravity, f_ext=f_ext))
+    def tangent(psi, psid):
+        if wrenches:
+            return joint_wrench_jacobian(model, q, psi, psid, gravity=gravity, f_ext=f_ext)
+        return torque_jacobian(model, q, psi, psid, gravity=gravity, f_ext=f_ext)
+
     if coords == "tangent":
-        jac[0] = _theta_columns_to_q(model, q, jac[0], n_rows=1)
-    return jac
+        jac = tangent(qd, qdd)
+        jac = jac._replace(dq=_theta_columns_to_q(model, q, jac.dq, n_rows=2 if wrenches else 1))
+    else:
+        jac = _q_coords_jacobian(model, tangent, q, qd, qdd, gravity, f_ext)
+    if not wrenches:
+        return list(jac)
+    return [torch.cat((model.K_full.mT @ n.flatten(-3, -2), n.flatten(-3, -2)), dim=-2)
+            for n in jac]
+
+
+def _q_coords_jacobian(model: Model, tangent, q: Tensor, qdot: Tensor, qddot: Tensor,
+                       gravity: Tensor | None, f_ext: Tensor | None) -> Jacobian:
+    """A Jacobian w.r.t. ``(q, qdot, qddot)`` from ``tangent(psi, psidot)``, the same
+    Jacobian w.r.t. ``(d theta, d psi, d psidot)`` at the velocities of the rates, chained
+    through the jet of the rates themselves (:func:`~torchcmtm.jacobians._rate_jets`)
+    rather than of rates recovered from psi (``coords="q"`` of the Jacobian functions,
+    which loses digits near rotation angle 2 pi).  q (*B, nq), qdot, qddot (*B, nv) of one
+    batch shape, expanded here to the batch that gravity, f_ext and the model's parameters
+    add (the Jacobian's)."""
+    extra = [model.param_batch]
+    if gravity is not None:
+        extra.append(gravity.shape[:-1])
+    if f_ext is not None:
+        extra.append(check_f_ext(model, f_ext, q.shape[:-1]).shape[:-2])
+    batch = torch.broadcast_shapes(q.shape[:-1], *extra)
+    q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
+    groups = _rate_jets(model, q, qdot, qddot)
+    return _to_q_coords(tangent(*_velocities(qdot, qddot, groups)), _coordinate_jet(groups))
 
 
 def _vjp_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor
@@ -363,7 +415,8 @@ def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
     Returns:
         ``tau (*B, nv)``, or ``(tau, f_joint)``; the values of
         :func:`~torchcmtm.inverse_dynamics` and, for either choice of backward, the same
-        gradients w.r.t. every tensor input (q, qd, qdd, gravity, f_ext, model parameters).
+        gradients w.r.t. every tensor input (q, qd, qdd, gravity, f_ext, model parameters),
+        where ``R_off`` is a rotation (see :class:`InverseDynamics`).
     """
     _check_coords(coords)
     check_flag("return_wrenches", return_wrenches)
@@ -417,7 +470,11 @@ class InverseDynamics(nn.Module):
     ``backend="eager"``: AOT autograd's compiled Function has no jvp).  The analytical
     backward assumes rotation ``R_off`` (a learnable one leaves SO(3) after a step, see
     :class:`ModelModule`; there its state gradients differ from autograd's:
-    ``analytical_grad=False``, or parametrise the rotation).
+    ``analytical_grad=False``, or parametrise the rotation); under double backward the
+    derivative of the state gradients w.r.t. ``R_off`` is autograd's along SO(3) only
+    (exact through a parametrisation such as ``so3_exp(w) @ R0``).  PyTorch's legacy
+    batched gradients (``is_grads_batched=True``, ``autograd.functional.jacobian(...,
+    vectorize=True)``) cannot run the analytical backward; use ``torch.func``.
     """
 
     def __init__(self, model: Model | ModelModule, *, gravity=GRAVITY, coords: str = "tangent",
@@ -431,7 +488,7 @@ class InverseDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None):
-        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
+        model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
         return inverse_dynamics_ad(model, q, qd, qdd, self.gravity, f_ext, self.coords,
                                    self.return_wrenches, self.analytical_grad)
 
@@ -457,7 +514,7 @@ class ForwardKinematics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None
                 ) -> Kinematics | FrameMotion:
-        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd)
+        model = _model_for(self.robot, None, q=q, qd=qd, qdd=qdd)
         kin = forward_kinematics(model, q, qd, qdd)
         return kin if self.frames is None else frame_motion(model, kin, self.frames)
 
@@ -489,11 +546,14 @@ class TorqueJacobian(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None) -> Jacobian:
-        model = _model_for(self.robot, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
-        if self.coords == "q":
-            q, qd, qdd = _broadcast_state(model, q, qd, qdd)
-            qd, qdd = velocity_from_qdot(model, q, qd, qdd)
-        return torque_jacobian(model, q, qd, qdd, self.coords, self.rows, self.gravity, f_ext)
+        model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
+        if self.coords == "tangent":
+            return torque_jacobian(model, q, qd, qdd, "tangent", self.rows, self.gravity, f_ext)
+        q, qd, qdd = _broadcast_state(model, q, qd, qdd)
+        return _q_coords_jacobian(
+            model, lambda psi, psid: torque_jacobian(model, q, psi, psid, "tangent", self.rows,
+                                                     self.gravity, f_ext),
+            q, qd, qdd, self.gravity, f_ext)
 
 
 __all__ = [

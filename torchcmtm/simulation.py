@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import numbers
 import operator
+import reprlib
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -40,17 +41,19 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
-from .dynamics import GRAVITY, inverse_dynamics, world_inertias
+from .dynamics import GRAVITY, check_f_ext, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
+    _coordinate_jet,
+    _jet_groups,
     _jet_inverse,
     _theta_columns_to_q,
+    _to_q_coords,
     _with_columns,
-    coordinate_jet,
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, base_acceleration, kinematics, subtree_sum, world_axes
 from .layers import (
     PARAMS,
     ModelModule,
@@ -110,11 +113,20 @@ def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
     return tau
 
 
+def _check_loads(model: Model, gravity, f_ext: Tensor | None, batch: torch.Size | None
+                 ) -> None:
+    """Gravity and f_ext checked against ``batch``, that of the state and the torques (the
+    inverse dynamics checks them against the state's alone; None: their own shapes only)."""
+    base_acceleration(model, gravity, batch)
+    check_f_ext(model, f_ext, batch)
+
+
 def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
                  f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
+    _check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
     dyn = inverse_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
     # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
     chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
@@ -140,7 +152,10 @@ def forward_dynamics(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
         qdd).tau == tau``; equals ``pinocchio.aba(model, data, q, v, tau, fext)``.
         ``b = inverse_dynamics(q, qd, 0).tau`` and ``M`` by :func:`mass_matrix`; the
         solve is a batched Cholesky (``torch.linalg.cholesky_ex`` / ``cholesky_solve``).
-        States whose M is not positive definite (a DoF that moves no mass) give NaN.
+        States whose M is singular (a DoF that moves no mass) give NaN where the
+        factorisation fails; when rounding leaves such a pivot slightly positive instead
+        (e.g. 1e-16), the solve succeeds and that DoF's acceleration is huge (about
+        ``1e16`` times the torque), so models with massless DoFs should not be solved.
     """
     return _solve_parts(model, q, qd, tau, gravity, f_ext)[2]
 
@@ -160,17 +175,20 @@ class ForwardDynamicsDerivatives(NamedTuple):
 
 
 def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
-                 f_ext: Tensor | None, coords: str) -> tuple[ForwardDynamicsDerivatives, Tensor,
-                                                             Tensor]:
-    """:class:`ForwardDynamicsDerivatives`, and the state's ``psi``, ``psidot``."""
+                 f_ext: Tensor | None, coords: str, qdot: Tensor | None = None
+                 ) -> tuple[ForwardDynamicsDerivatives, Tensor, Tensor]:
+    """:class:`ForwardDynamicsDerivatives`, and the state's ``psi``, ``psidot``; with
+    coords "q", ``qdot`` are the rates that ``qd = psi`` came from, if known (the jet then
+    does not recover them, :func:`~torchcmtm.jacobians._jet_groups`)."""
     _check_coords(coords)
     q, qd, psidot, chol = _solve_parts(model, q, qd, tau, gravity, f_ext)
-    jac = torque_jacobian(model, q, qd, psidot, coords, gravity=gravity, f_ext=f_ext)
+    jac = torque_jacobian(model, q, qd, psidot, gravity=gravity, f_ext=f_ext)
     eye = torch.eye(model.nv, dtype=q.dtype, device=q.device)
     Tinv = torch.cholesky_solve(eye.expand(chol.shape), chol)        # M^{-1}
     out = psidot
     if coords == "q":
-        jet = coordinate_jet(model, q, qd, psidot)
+        jet = _coordinate_jet(_jet_groups(model, q, qd, psidot, qdot))
+        jac = _to_q_coords(jac, jet)
         if jet is not None:
             # d tau / d qddot = M J (J block-diagonal), so its inverse is J^{-1} M^{-1}
             rows = _jet_inverse(model, q) @ Tinv.index_select(-2, jet.dofs)
@@ -208,7 +226,10 @@ def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau
 
     Returns:
         :class:`ForwardDynamicsDerivatives` ``(qdd, dq, dqd, dtau)``, the Jacobians
-        ``(*B, nv, nv)``; ``qdd`` is ``psidot`` ("tangent") or ``qddot`` ("q").
+        ``(*B, nv, nv)``; ``qdd`` is ``psidot`` ("tangent") or ``qddot`` ("q").  ``dtau``
+        depends on q alone: where tau, gravity or f_ext add batch dimensions that q lacks
+        it is an expanded view, one matrix shared by those samples (``.clone()`` it before
+        writing into it).
     """
     return _derivatives(model, q, qd, tau, gravity, f_ext, coords)[0]
 
@@ -223,7 +244,7 @@ def _layer_output(model: Model, coords: str, q: Tensor, qd: Tensor, tau: Tensor,
         return forward_dynamics(model, q, qd, tau, gravity, f_ext)
     psi = velocity_from_qdot(model, q, qd, torch.zeros_like(qd))[0]
     psidot = forward_dynamics(model, q, psi, tau, gravity, f_ext)
-    jet = coordinate_jet(model, q, psi, psidot)
+    jet = _coordinate_jet(_jet_groups(model, q, psi, psidot, qdot=qd))
     return psidot if jet is None else _with_columns(psidot, jet.dofs, jet.qddot)
 
 
@@ -265,7 +286,8 @@ class ForwardDynamicsFunction(torch.autograd.Function):
         need = ctx.needs_input_grad[2:]
         psi = qd if coords == "tangent" else velocity_from_qdot(model, q, qd,
                                                                 torch.zeros_like(qd))[0]
-        der, psi, psidot = _derivatives(model, q, psi, tau, gravity, f_ext, coords)
+        der, psi, psidot = _derivatives(model, q, psi, tau, gravity, f_ext, coords,
+                                        None if coords == "tangent" else qd)
         g = grad.unsqueeze(-2)
         lam = (g @ der.dtau).squeeze(-2)
         gq = (g @ der.dq).squeeze(-2)
@@ -315,11 +337,13 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
             through the recursion and the Cholesky solve everywhere.
 
     Returns:
-        (*B, nv), with the same gradients w.r.t. every tensor input for either backward.
+        (*B, nv), with the same gradients w.r.t. every tensor input for either backward
+        (where ``R_off`` is a rotation, as for :func:`~torchcmtm.layers.inverse_dynamics_ad`).
     """
     _check_coords(coords)
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
+    _check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
     gravity = _gravity_tensor(model, gravity)
     check_flag("analytical_grad", analytical_grad)
     if not _function_applies(analytical_grad, model, q, qd, tau, gravity, f_ext):
@@ -355,7 +379,7 @@ class ForwardDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
                 f_ext: Tensor | None = None) -> Tensor:
-        model = _model_for(self.robot, q=q, qd=qd, tau=tau, f_ext=f_ext)
+        model = _model_for(self.robot, self.gravity, q=q, qd=qd, tau=tau, f_ext=f_ext)
         return forward_dynamics_ad(model, q, qd, tau, self.gravity, f_ext, self.coords,
                                    self.analytical_grad)
 
@@ -412,9 +436,13 @@ def _check_dt(model: Model, dt):
     if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
         raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
                         f"{dt!r}")
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive finite number, got {dt!r}")
-    return float(dt)
+    try:
+        value = float(dt)
+    except OverflowError:                                 # an int beyond the float range
+        value = math.inf
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"dt must be a positive finite number, got {reprlib.repr(dt)}")
+    return value
 
 
 def _check_steps(n_steps) -> int:
@@ -443,14 +471,16 @@ class Rollout(NamedTuple):
 def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: float,
             n_steps: int | None = None, gravity=GRAVITY, f_ext: Tensor | None = None,
             analytical_grad: bool = False) -> Rollout:
-    """Simulate with the semi-implicit (symplectic) Euler scheme on the joint group.
+    """Simulate with the semi-implicit Euler scheme on the joint group.
 
         qdd_k     = FD(q_k, qd_k, tau_k)
         qd_{k+1}  = qd_k + dt qdd_k
         q_{k+1}   = q_k (+) dt qd_{k+1}                    (:func:`integrate`)
 
-    The scheme is first order and symplectic for conservative systems: the energy error
-    stays bounded (O(dt)) instead of drifting.  Everything is batched over ``*B`` and
+    The scheme is first order.  It updates the velocity, not the momentum ``M(q) qd``, so
+    it is symplectic (and its energy error bounded) only where M is constant; with a
+    configuration-dependent M the energy of a conservative system can drift slowly (O(dt)
+    per unit time).  Everything is batched over ``*B`` and
     differentiable (plain autograd, or the analytical forward-dynamics backward with
     ``analytical_grad=True``).
 
@@ -493,6 +523,9 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
 
         def torque(k, q, qd):
             return tau[..., k, :]
+    # checked before the steps, which may be none
+    _check_loads(model, gravity, f_ext, None if callable(tau) else
+                 torch.broadcast_shapes(batch, tau.shape[:-2]))
     qs, qds, qdds = [q], [qd], []
     for k in range(steps):
         qdd = forward_dynamics_ad(model, q, qd, torque(k, q, qd), gravity, f_ext,
