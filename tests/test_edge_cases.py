@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from robots import build_torch, random_spec, random_state
+from robots import build_torch, random_spec, random_state, torch_model
 
 import torchcmtm as tc
 from torchcmtm._cache import SharedCache
@@ -247,6 +247,7 @@ def _f64(*shape):
     (2.5, TypeError, "chunk_size must be a positive int"),
     ("4", TypeError, "chunk_size must be a positive int"),
     (True, TypeError, "chunk_size must be a positive int"),
+    (-1.0, TypeError, "chunk_size must be a positive int"),       # -1 is "pick one"; -1.0 not
 ])
 def test_bad_chunk_sizes_are_refused(chunk_size, error, match):
     """A negative chunk size once returned the uninitialised output (its loop never ran)."""
@@ -527,3 +528,24 @@ def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     (g_ref,) = torch.autograd.grad(tc.inverse_dynamics(model, q, qd, qdd, gravity=torch.tensor(
         [0, 0, -9.81], dtype=torch_f64)).tau.sum(), q)
     assert torch.equal(g, g_ref)
+
+
+def test_selections_refuse_arrays_and_bytes_by_name():
+    """NumPy arrays that are not integer scalars raised NumPy's own message, and bytes were
+    read as a sequence of indices; a link name given as a joint names the link's joint."""
+    model = torch_model("ur5")
+    q, qd, qdd = random_state(model, seed=4)
+    for bad, match in [(np.array([[0, 1]]), r"rows\[0\] must be an integer index, got an "
+                                             r"array of shape \(2,\)"),
+                       (np.array(1.5), r"rows must be an integer index, got an array of "
+                                       r"shape \(\) and dtype float64"),
+                       (b"\x00\x01", "rows must be an index, a name or an ordered sequence "
+                                     "of them, got bytes")]:
+        with pytest.raises(TypeError, match=match):
+            tc.torque_jacobian(model, q, qd, qdd, rows=bad)
+    got = tc.torque_jacobian(model, q, qd, qdd, rows=[np.int64(1), np.array(2)])
+    ref = tc.torque_jacobian(model, q, qd, qdd, rows=[1, 2])
+    assert all(torch.equal(a, b) for a, b in zip(got, ref))
+    with pytest.raises(KeyError, match="'shoulder_link' is the link of joint "
+                                       "'shoulder_pan_joint'"):
+        tc.torque_jacobian(model, q, qd, qdd, rows="shoulder_link")

@@ -727,6 +727,68 @@ def test_model_constructor_checks_parent_order():
               model.axis, model.R_off, model.p_off, model.mass, model.com, model.inertia)
 
 
+def test_model_constructor_gives_each_missing_limit_its_own_tensor():
+    """One +inf tensor served q_upper, v_limit and tau_limit: writing one changed all three."""
+    ur5 = rb.torch_model("ur5")
+    model = Model(ur5.joint_names, ur5.link_names, ur5.parents, ur5.joint_types, ur5.axis,
+                  ur5.R_off, ur5.p_off, ur5.mass, ur5.com, ur5.inertia)
+    limits = (model.q_lower, model.q_upper, model.v_limit, model.tau_limit)
+    assert len({t.data_ptr() for t in limits}) == 4
+    model.tau_limit.fill_(50.0)
+    assert torch.isinf(model.q_upper).all() and torch.isinf(model.v_limit).all()
+    assert (model.q_lower == -math.inf).all()
+    with pytest.raises(ValueError, match="continuous has 2 entries for 6 links"):
+        Model(ur5.joint_names, ur5.link_names, ur5.parents, ur5.joint_types, ur5.axis,
+              ur5.R_off, ur5.p_off, ur5.mass, ur5.com, ur5.inertia, continuous=[True, False])
+
+
+def test_builder_names_and_ignored_arguments():
+    """A new link may not take a frame's name (the frame was silently replaced), fixed joint
+    names count as joint names, an unused axis is still checked, and a continuous joint
+    is unbounded whatever lower/upper say (as the URDF loader makes it)."""
+    b = ModelBuilder()
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute")
+    b.add_frame("tip", "l1", p=(1.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="link name 'tip' is already the name of a frame"):
+        b.add_joint("j2", "l1", "tip", "revolute")
+    b.add_joint("f1", "l1", "l1_fixed", "fixed")
+    with pytest.raises(ValueError, match="joint name 'f1' is used twice"):
+        b.add_joint("f1", "l1", "other", "revolute")
+    with pytest.raises(ValueError, match="joint name 'f1' is used twice"):
+        b.add_joint("f1", "l1", "other", "fixed")
+    with pytest.raises(TypeError, match="add_joint 's1': axis must be 3 numbers"):
+        b.add_joint("s1", "l1", "ls", "spherical", axis="garbage")
+    with pytest.raises(ValueError, match="add_joint 's1': axis must be finite"):
+        b.add_joint("s1", "l1", "ls", "spherical", axis=(math.nan,) * 3)
+    b.add_joint("s1", "l1", "ls", "spherical", axis=None)
+    b.add_joint("c1", "ls", "lc", "continuous", lower=-1.0, upper=1.0)
+    model = b.build()
+    assert model.frames["tip"].link == 0 and float(model.frames["tip"].p[0]) == 1.0
+    c = model.v_start[model.joint_index("c1")]
+    assert model.q_lower[c] == -math.inf and model.q_upper[c] == math.inf
+
+
+def test_frames_compare_by_identity_and_replace_copies_the_frame_table():
+    model = rb.torch_model("ur5")
+    f = next(iter(model.frames.values()))
+    twin = model_module.Frame(f.name, f.link, f.R.clone(), f.p.clone())
+    assert f == f and f != twin                        # raised: tensors have no truth value
+    new = model.replace(mass=model.mass * 2)
+    assert new.frames == model.frames and new.frames is not model.frames
+
+
+def test_structure_tables_do_not_depend_on_the_default_device(monkeypatch):
+    """The first build of a CPU model's tables under a meta default device failed (the K
+    tables were made on the default device, then copied)."""
+    model = rb.torch_model("ur5")
+    monkeypatch.setattr(model_module, "_STRUCTURES", SharedCache(8))   # nothing cached
+    with torch.device("meta"):
+        fresh = model.rebuilt()
+    assert fresh.K_dof.device.type == "cpu"
+    assert torch.equal(fresh.K_full, model.K_full)
+
+
 def test_from_pinocchio_unsupported_joint():
     pm = pin.Model()
     pm.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), "planar_joint")

@@ -70,14 +70,17 @@ def forward_ad_active() -> bool:
     return any(i.key() == jvp for i in retrieve_all_functorch_interpreters())
 
 
-def check_chunk_size(chunk_size) -> int | None:
-    """``chunk_size`` as given (a positive int, or None for no chunking); TypeError or
-    ValueError otherwise (-1, the functions' "pick one", is resolved before)."""
+def check_chunk_size(chunk_size, model=None) -> int | None:
+    """``chunk_size`` as given (a positive int, or None for no chunking); with ``model``,
+    the integer -1 (the functions' "pick one") is :func:`default_chunk`'s; TypeError or
+    ValueError otherwise (-1.0 is not an integer)."""
     if chunk_size is None:
         return None
     if isinstance(chunk_size, bool) or not hasattr(type(chunk_size), "__index__"):
         raise TypeError(f"chunk_size must be a positive int, -1 or None, got {chunk_size!r}")
     chunk_size = operator.index(chunk_size)
+    if chunk_size == -1 and model is not None:
+        return default_chunk(model)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, -1 or None, got {chunk_size}")
     return chunk_size

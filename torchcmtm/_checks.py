@@ -126,6 +126,10 @@ def as_index(name: str, x, n: int, of: str = "items") -> int:
                                   or x.dtype == torch.bool):
         raise TypeError(f"{name} must be an integer index, got a tensor of shape "
                         f"{tuple(x.shape)} and dtype {x.dtype}")
+    kind = getattr(getattr(x, "dtype", None), "kind", None)           # NumPy arrays
+    if kind is not None and (x.ndim != 0 or kind not in "iu"):
+        raise TypeError(f"{name} must be an integer index, got an array of shape "
+                        f"{tuple(x.shape)} and dtype {x.dtype}")
     if isinstance(x, bool) or (not isinstance(x, Tensor) and not hasattr(x, "__index__")):
         raise TypeError(f"{name} must be an integer index (or a name), got {x!r}")
     i = operator.index(x) if not isinstance(x, Tensor) else int(x)
@@ -183,7 +187,7 @@ def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "i
     ndim = getattr(x, "ndim", None)
     if isinstance(x, str) or (ndim == 0 if ndim is not None else hasattr(type(x), "__index__")):
         return [look_up(name, x) if isinstance(x, str) else as_index(name, x, n, of)]
-    if isinstance(x, (set, frozenset, dict)) or not hasattr(x, "__iter__"):
+    if isinstance(x, (set, frozenset, dict, bytes, bytearray)) or not hasattr(x, "__iter__"):
         raise TypeError(f"{name} must be an index, a name or an ordered sequence of them, "
                         f"got {type(x).__name__}")
     return [look_up(f"{name}[{k}]", v) if isinstance(v, str)

@@ -224,7 +224,8 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     :func:`centroidal_momentum`'s ``h`` and ``hdot`` (including the motion of the CoM
     with q); in tangent coordinates ``(dh.dq, dhdot.dq, dhdot.dqd, dhdot.dqdd)`` equal
     Pinocchio's ``computeCentroidalDynamicsDerivatives`` ``(dh_dq, dhdot_dq, dhdot_dv,
-    dhdot_da)``, and ``dh.dqd = dhdot.dqdd = A_G``.
+    dhdot_da)``, and ``dh.dqd = dhdot.dqdd = A_G`` (``A_G J`` with ``coords="q"``, the
+    ``J`` of :func:`~torchcmtm.coordinate_jet`).
 
     Args:
         model, q, qd, qdd: as :func:`centroidal_momentum` (qd, qdd always v layout).

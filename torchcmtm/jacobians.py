@@ -48,7 +48,6 @@ from torch import Tensor
 
 from ._batching import (
     check_chunk_size,
-    default_chunk,
     forward_ad_active,
     in_chunks,
     under_func_transform,
@@ -771,7 +770,7 @@ def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravi
     :func:`~torchcmtm._batching.in_chunks`.
     """
     vectors, g, f_ext, batch = _state_inputs(model, vectors, batch, gravity, f_ext)
-    chunk = default_chunk(model) if chunk_size == -1 else check_chunk_size(chunk_size)
+    chunk = check_chunk_size(chunk_size, model)
     return in_chunks(run, model, dict(vectors, base_acc=g, f_ext=f_ext),
                      dict(dict.fromkeys(vectors, 1), base_acc=1, f_ext=2), batch, chunk,
                      out_shape)
@@ -785,7 +784,9 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
     Equals ``jacfwd`` of ``inverse_dynamics(model, q, qd, qdd).tau`` w.r.t. the joint
     variations; in tangent coordinates it equals Pinocchio's ``computeRNEADerivatives``
-    (``dtau_dq``, ``dtau_dv``, ``M``), and ``dtau/dqdd`` is the mass matrix in both.
+    (``dtau_dq``, ``dtau_dv``, ``M``), whose ``dtau/dpsidot`` is the mass matrix; with
+    ``coords="q"`` ``dtau/dqddot`` is ``M J`` (the ``J`` of :func:`coordinate_jet`, the
+    identity on revolute and prismatic DoFs).
     Row r (link j) against column c (link k): ``a_r^T (G^_j rho2_c + 2 M^_j rho3_c)`` if
     ``k in P^(j)`` and ``a_r^T Psi_c`` if ``k in C(j)``, with the world axis ``a_r = A_j K_r``.
 

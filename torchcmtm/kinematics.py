@@ -356,7 +356,10 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
 
     A frame rigidly attached to link l at ``(R_f, p_f)`` has ``X_f = X_l X(A_f, 0, 0)``, so
     ``v_f = A_f^{-1} v_l`` and ``vd_f = A_f^{-1} vd_l`` (eqs. 46, 48 with no joint motion).
-    Frames on the world (a fixed root's merged links) are at rest.
+    Frames on the world (a fixed root's merged links) are at rest: ``v_f = vd_f = 0``.
+    ``kin`` is meant to be :func:`forward_kinematics`' (no gravity); with the ``kin`` of
+    :func:`~torchcmtm.inverse_dynamics`, whose ``vd`` includes the base acceleration
+    ``[-g; 0]``, the frames on links include it too but the frames on the world do not.
     """
     check_kinematics(model, kin)
     fr = [model.frames[f] for f in frame_names(model, frames)]

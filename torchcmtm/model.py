@@ -75,9 +75,11 @@ _TYPE_NAMES = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
-    """A named frame rigidly attached to link ``link`` (-1: the world) at ``(R, p)``."""
+    """A named frame rigidly attached to link ``link`` (-1: the world) at ``(R, p)``.
+
+    Compared by identity (its tensors have no single truth value)."""
 
     name: str
     link: int
@@ -118,20 +120,21 @@ def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointTy
     T["dof_link"] = dl = torch.tensor(dof_link, dtype=torch.long, device=dev)
     # K_dof = [axis; axis] * weights + units: weights pick the axis half of revolute (angular)
     # and prismatic (linear) DoFs; units are the spherical (angular) and free columns
-    weights = torch.zeros(nv, 6, dtype=dtype)
-    units = torch.zeros(nv, 6, dtype=dtype)
+    # built on the CPU whatever torch's default device (the tables then move to ``dev``)
+    weights = torch.zeros(nv, 6, dtype=dtype, device="cpu")
+    units = torch.zeros(nv, 6, dtype=dtype, device="cpu")
     for t, s in zip(joint_types, v_start):
         if t == JointType.REVOLUTE:
             weights[s, 3:] = 1
         elif t == JointType.PRISMATIC:
             weights[s, :3] = 1
         elif t == JointType.SPHERICAL:
-            units[s:s + 3, 3:] = torch.eye(3, dtype=dtype)
+            units[s:s + 3, 3:] = torch.eye(3, dtype=dtype, device="cpu")
         else:
-            units[s:s + 6] = torch.eye(6, dtype=dtype)
+            units[s:s + 6] = torch.eye(6, dtype=dtype, device="cpu")
     T["_K_weights"], T["_K_units"] = weights.to(dev), units.to(dev)
     # (L, 1, nv): 1 where DoF d belongs to link l
-    onehot = torch.zeros(L, 1, nv, dtype=dtype)
+    onehot = torch.zeros(L, 1, nv, dtype=dtype, device="cpu")
     onehot[dof_link, 0, range(nv)] = 1
     T["_dof_onehot"] = onehot.to(dev)
     # tree levels: depth of each link; level order = links sorted by (depth, index)
@@ -212,6 +215,9 @@ class Model:
         parents: parent link of each link, -1 for a root (tuple of int, ``parents[i] < i``).
         joint_types: :class:`JointType` of each link's joint.
         axis: (L, 3) unit axis of revolute/prismatic joints (zero for the others).
+            ``K_dof`` and ``K_full`` are computed from it at construction: to change the
+            axes, build a new model (:meth:`rebuilt` of a copy, :class:`ModelBuilder`)
+            rather than assigning to ``axis``.
         R_off (*Bm, L, 3, 3), p_off (*Bm, L, 3): fixed joint placements in the parent frame.
         mass (*Bm, L), com (*Bm, L, 3), inertia (*Bm, L, 3, 3): link inertia, the inertia
             tensor about the centre of mass in link axes (its symmetric part is used,
@@ -261,6 +267,8 @@ class Model:
         self.link_names = tuple(link_names)
         self.parents = tuple(int(x) for x in parents)
         self.joint_types = tuple(JointType(t) for t in joint_types)
+        if continuous is not None and len(continuous) != L:
+            raise ValueError(f"Model: continuous has {len(continuous)} entries for {L} links")
         self.continuous = tuple(bool(c) for c in (continuous or [False] * L))
         self.axis = axis
         self.R_off, self.p_off = R_off, p_off
@@ -269,11 +277,14 @@ class Model:
         self.n_links = L
         self._build_tables()                                # nv, v_start, link_nv, ...
         self.nq = self.nv
-        inf = torch.full((self.nv,), math.inf, dtype=axis.dtype, device=axis.device)
-        self.q_lower = -inf if q_lower is None else q_lower
-        self.q_upper = inf if q_upper is None else q_upper
-        self.v_limit = inf if v_limit is None else v_limit
-        self.tau_limit = inf if tau_limit is None else tau_limit
+
+        def unbounded(sign: float) -> Tensor:          # one tensor per limit: none aliases
+            return torch.full((self.nv,), sign * math.inf, dtype=axis.dtype, device=axis.device)
+
+        self.q_lower = unbounded(-1.0) if q_lower is None else q_lower
+        self.q_upper = unbounded(1.0) if q_upper is None else q_upper
+        self.v_limit = unbounded(1.0) if v_limit is None else v_limit
+        self.tau_limit = unbounded(1.0) if tau_limit is None else tau_limit
 
     # --- derived integer tables ---------------------------------------------------------
 
@@ -367,8 +378,13 @@ class Model:
         try:
             return self.joint_names.index(name)
         except ValueError:
+            if name in self.link_names:
+                hint = (f" ({name!r} is the link of joint "
+                        f"{self.joint_names[self.link_names.index(name)]!r})")
+            else:
+                hint = self._frame_hint(name)
             raise KeyError(f"joint name {name!r} is not a moving joint of {self.name!r}; "
-                           f"known: {list(self.joint_names)}{self._frame_hint(name)}") from None
+                           f"known: {list(self.joint_names)}{hint}") from None
 
     def link_index(self, name: str) -> int:
         """Index of the link named ``name`` (a moving joint's child link or joint name)."""
@@ -418,6 +434,7 @@ class Model:
         # the structure tables depend on names, parents, types and axes only: share them
         new = copy.copy(self)
         new.__dict__.update(params)
+        new.frames = dict(self.frames)
         try:
             _ = new.param_batch
         except RuntimeError:
@@ -437,8 +454,9 @@ class Model:
         return self._remake(lambda name, t: params.get(name, t))
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> Model:
-        """A copy with every tensor moved to ``dtype`` (a floating torch.dtype) and ``device``
-        (a torch.device, a device string such as ``"cuda:0"`` or a CUDA index)."""
+        """A new model with every tensor in ``dtype`` (a floating torch.dtype) and on
+        ``device`` (a torch.device, a device string such as ``"cuda:0"`` or a CUDA index);
+        as :meth:`torch.Tensor.to`, tensors already there are shared, not copied."""
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"Model.to: dtype must be a floating point torch.dtype (e.g. "
                             f"torch.float32), got {dtype!r}")
@@ -730,13 +748,17 @@ class ModelBuilder:
     Joint types: ``revolute`` (or ``continuous``), ``prismatic``, ``spherical``, ``free``
     and ``fixed`` (merged into the parent; its child link stays a named frame).  Offsets
     ``p``, ``R`` place the joint frame in the parent link frame; inertias (``mass``, ``com``,
-    ``inertia`` about the centre of mass) are in the child link frame.
+    ``inertia`` about the centre of mass) are in the child link frame.  Joint names (fixed
+    ones included), link names and frame names are each unique, and a new link may not take
+    the name of a frame.
 
     Every argument is checked when it is given (ValueError/TypeError naming it): vectors
     ``(3,)`` and matrices ``(3, 3)`` finite, ``R`` a rotation (``R^T R = I``, ``det R = 1``
     within 1e-6), ``mass >= 0``, ``inertia`` symmetric, positive semi-definite and obeying the
     triangle inequality (the rule of :func:`~torchcmtm.urdf.read_urdf`; ``check_inertia=False``
-    accepts inertias that fail the last two), ``lower <= upper``, limits ``>= 0``.
+    accepts inertias that fail the last two), ``lower <= upper``, limits ``>= 0``; ``axis``
+    finite for every type (or None where unused), and non-zero for revolute and prismatic
+    joints, the only ones that use it.
     """
 
     def __init__(self, name: str = "robot", check_inertia: bool = True):
@@ -746,6 +768,7 @@ class ModelBuilder:
         self.check_inertia = check_inertia
         self._placement: dict[str, tuple[int, Tensor, Tensor]] = {}  # link -> (link idx, R, p)
         self._names, self._links, self._parents, self._types = [], [], [], []
+        self._fixed_names: set[str] = set()
         self._axes, self._R, self._p, self._cont = [], [], [], []
         self._M: list[Tensor] = []
         self._frames: dict[str, Frame] = {}
@@ -803,7 +826,8 @@ class ModelBuilder:
                   effort_limit: float | None = None) -> None:
         """Add a joint from link ``parent`` to a new link ``child``; see the class doc.
 
-        ``lower``, ``upper`` bound revolute and prismatic joints (ignored for the others);
+        ``lower``, ``upper`` bound revolute and prismatic joints (ignored for the others,
+        ``continuous`` included, which are unbounded as the URDF loader makes them);
         a ``velocity_limit`` or ``effort_limit`` of None means none (+inf); 0 is kept, as
         Pinocchio keeps it.
         """
@@ -816,6 +840,11 @@ class ModelBuilder:
                            f"links: {sorted(self._placement)}")
         if child in self._placement or (not self._placement and child == parent):
             raise ValueError(f"add_joint {name!r}: link {child!r} already exists")
+        if child in self._frames:
+            raise ValueError(f"add_joint {name!r}: link name {child!r} is already the name of "
+                             "a frame (add_frame)")
+        if name in self._fixed_names:
+            raise ValueError(f"add_joint: joint name {name!r} is used twice (a fixed joint)")
         if name in self._names:
             root = name == "root_joint" and self._types[0] == JointType.FREE
             raise ValueError(f"add_joint: joint name {name!r} is used twice"
@@ -828,7 +857,10 @@ class ModelBuilder:
         p = _array(where, "p", p, (3,))
         M = self._body(where, mass, com, inertia)
         ax = torch.zeros(3, dtype=torch.float64)        # the axis of the 1-DoF joints only
-        if jt in (JointType.REVOLUTE, JointType.PRISMATIC):
+        if jt not in (JointType.REVOLUTE, JointType.PRISMATIC):
+            if axis is not None:                        # unused, but not left unchecked
+                _array(where, "axis", axis, (3,))
+        else:
             ax = _array(where, "axis", axis, (3,))
             n = torch.linalg.norm(ax)
             if n < 1e-12:
@@ -855,6 +887,7 @@ class ModelBuilder:
         anc, Ra, pa = self._placement[parent]
         R_tot, p_tot = Ra @ R, pa + Ra @ p
         if type == "fixed":
+            self._fixed_names.add(name)
             self._placement[child] = (anc, R_tot, p_tot)
             self._frames[child] = Frame(child, anc, R_tot, p_tot)
             if anc >= 0:
@@ -881,7 +914,7 @@ class ModelBuilder:
         self._cont.append(continuous)
         self._M.append(M)
         nv = NV_OF[jt]
-        bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC)
+        bounded = jt in (JointType.REVOLUTE, JointType.PRISMATIC) and not continuous
         self._lower += [lo if (bounded and lo is not None) else -math.inf] * nv
         self._upper += [hi if (bounded and hi is not None) else math.inf] * nv
         self._vlim += [math.inf if vlim is None else vlim] * nv
