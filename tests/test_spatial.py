@@ -448,6 +448,39 @@ def test_quaternion_conventions_and_round_trips():
     close(mq, quat, 1e-14)
 
 
+def test_so3_log_second_derivatives_at_and_near_the_identity():
+    """log(exp(q)) = q has a zero Hessian.  Through |xyz| the double backward was NaN at the
+    identity and the Hessian 8e-9 at angle 2e-8 (cancellation in atan2(s, w) / s); the
+    series in s^2 / w^2 keeps it at rounding."""
+    axis = torch.tensor([0.48, -0.6, 0.64], dtype=F64)
+
+    def log_exp(q):
+        return so3_log(so3_exp(q))
+
+    for t in (0.0, 1e-12, 1e-9, 2e-8, 1e-7, 1e-5, 1e-3, 0.014, 0.015, 0.1, 1.0, 3.0):
+        H = torch.func.jacfwd(torch.func.jacrev(log_exp))(axis * t)
+        assert float(H.abs().max()) < 1e-14, (t, float(H.abs().max()))
+    q = torch.zeros(3, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad(log_exp(q).square().sum(), q, create_graph=True)
+    (hv,) = torch.autograd.grad(g.sum(), q)
+    close(hv, torch.full((3,), 2.0, dtype=F64), 1e-15)
+
+
+def test_quat_to_rotvec_does_not_depend_on_the_scale():
+    """The small-angle switch is relative to the scale: a quaternion times 1e-9 gave 1.78
+    instead of 1.287 rad (and the small-s series had the wrong sign, 6e-6 relative for a
+    non-unit quaternion with small w)."""
+    quat = torch.tensor([0.288, -0.36, 0.384, 0.8], dtype=F64)
+    want = 2 * math.atan2(float(quat[:3].norm()), float(quat[3]))
+    for scale in (1e-12, 1e-9, 1.0, 1e3):
+        assert abs(float(quat_to_rotvec(quat * scale).norm()) - want) < 1e-15
+    tiny = torch.tensor([0.48 * 9e-9, -0.6 * 9e-9, 0.64 * 9e-9, 3e-6], dtype=F64)
+    want = 2 * math.atan2(9e-9, 3e-6)
+    assert abs(float(quat_to_rotvec(tiny).norm()) / want - 1) < 1e-15
+    half = so3_log(so3_exp(torch.tensor([1e-6, 0.0, 0.0])).half())
+    assert torch.isfinite(half).all()                   # 1e-8 rounded to 0 in float16: NaN
+
+
 def test_matrix_to_quat_every_branch():
     """Rotations near pi about each axis pick each of Shepperd's four candidates."""
     q = torch.tensor([[3.1, 0, 0], [0, 3.1, 0], [0, 0, 3.1], [0.1, 0.2, 0.3]], dtype=F64)

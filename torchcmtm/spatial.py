@@ -514,15 +514,27 @@ def matrix_to_quat(R: Tensor) -> Tensor:
 
 
 def quat_to_rotvec(quat: Tensor) -> Tensor:
-    """Rotation vector of a unit quaternion ``(x, y, z, w)``. (*, 4) -> (*, 3), |q| <= pi."""
+    """Rotation vector of a quaternion ``(x, y, z, w)`` (unit, or any non-zero multiple of
+    one: the result does not depend on the scale). (*, 4) -> (*, 3), |q| <= pi.
+
+    ``q = xyz * 2 atan2(s, w) / s`` with ``s = |xyz|``.  Where ``x = s^2 / w^2 < 1e-4``
+    (angles below about 0.02 rad, a test relative to the scale) the factor is the series
+    ``atan(sqrt(x)) / sqrt(x) = sum_k (-1)^k x^k / (2k + 1)`` (seven terms: exact in
+    float64), times ``2 / w``, which keeps first and second derivatives exact and finite
+    at the identity, where ``|xyz|`` has none.
+    """
     quat = torch.where(quat[..., 3:] < 0, -quat, quat)
     xyz, w = quat[..., :3], quat[..., 3]
-    s = torch.linalg.norm(xyz, dim=-1)
-    angle = 2 * torch.atan2(s, w)
-    small = s < 1e-8
-    s_safe = torch.where(small, torch.ones_like(s), s)
-    # angle / s -> 2 / w (1 + s^2 / (3 w^2)) as s -> 0
-    scale = torch.where(small, 2 / w * (1 + s**2 / (3 * w**2)), angle / s_safe)
+    s2 = (xyz * xyz).sum(-1)
+    small = s2 < 1e-4 * (w * w)
+    # the unselected branch of each where gets safe inputs, so that its gradient is 0, not NaN
+    w_s = torch.where(small, w, torch.ones_like(w))
+    x = torch.where(small, s2 / (w_s * w_s), torch.zeros_like(s2))
+    series = torch.zeros_like(x)
+    for k in range(6, -1, -1):
+        series = series * x + (-1) ** k / (2 * k + 1)
+    s = torch.sqrt(torch.where(small, torch.ones_like(s2), s2))
+    scale = torch.where(small, 2 * series / w_s, 2 * torch.atan2(s, w) / s)
     return xyz * scale[..., None]
 
 
