@@ -540,7 +540,9 @@ def test_selections_refuse_arrays_and_bytes_by_name():
                        (np.array(1.5), r"rows must be an integer index, got an array of "
                                        r"shape \(\) and dtype float64"),
                        (b"\x00\x01", "rows must be an index, a name or an ordered sequence "
-                                     "of them, got bytes")]:
+                                     "of them, got bytes"),
+                       (memoryview(b"\x00"), "rows must be an index, a name or an ordered "
+                                              "sequence of them, got memoryview")]:
         with pytest.raises(TypeError, match=match):
             tc.torque_jacobian(model, q, qd, qdd, rows=bad)
     got = tc.torque_jacobian(model, q, qd, qdd, rows=[np.int64(1), np.array(2)])

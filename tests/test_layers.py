@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
@@ -484,15 +485,43 @@ def test_q_coordinate_jacobians_near_angle_two_pi_stay_at_rounding():
     assert max(rel(a, b) for a, b in zip(got, want)) < 1e-13
 
 
+def test_q_coordinate_jacobians_with_batches_of_parameters_and_loads():
+    """The layers' q-coordinate Jacobians expand the state to the batch that the model's
+    parameters and f_ext add: per sample equal to the Jacobian of the plain layer; a
+    conflicting batch is refused by name."""
+    scale = torch.tensor([[1.0], [1.5]], dtype=F64)
+    model = CHAIN.replace(mass=CHAIN.mass * scale)                        # batch (2,)
+    q, qd, qdd = (x * 0.5 for x in state(CHAIN, seed=34))
+    f_ext = randn(3, 1, CHAIN.n_links, 6, seed=35)                        # batch (3, 1)
+    J = TorqueJacobian(model, coords="q")(q, qd, qdd, f_ext)
+    assert J.dq.shape == (3, 2, CHAIN.nv, CHAIN.nv)
+    x = tuple(t.clone().requires_grad_() for t in (q, qd, qdd))
+    got, want = (grads(InverseDynamics(model, coords="q", return_wrenches=True,
+                                       analytical_grad=a), x + (f_ext,)) for a in (True, False))
+    assert max(rel(a, b) for a, b in zip(got, want)) < 1e-13
+    for i in range(3):
+        for j in range(2):
+            plain = InverseDynamics(CHAIN.replace(mass=CHAIN.mass * scale[j]), coords="q",
+                                    analytical_grad=False)
+            ref = jacrev(plain, argnums=(0, 1, 2))(q, qd, qdd, f_ext[i, 0])
+            assert max(rel(a[i, j], b) for a, b in zip(J, ref)) < 1e-13
+    with pytest.raises(ValueError, match=r"f_ext has batch shape \(4,\), which does not "
+                                         r"broadcast with the batch shape \(2,\)"):
+        TorqueJacobian(model, coords="q")(q, qd, qdd, randn(4, CHAIN.n_links, 6))
+
+
 def test_model_tensors_that_require_grad_but_are_not_learnable_warn():
     """ModelModule copies them detached (no gradient would reach the caller's tensor)."""
     model = TREE.replace(mass=TREE.mass.clone().requires_grad_())
     with pytest.warns(UserWarning, match=r"model\.mass requires grad but is copied as a "
-                                         r"buffer.*learnable="):
+                                         r"buffer.*learnable=") as record:
         layer = InverseDynamics(model)
+    assert record[0].filename == __file__             # points at the caller, not the library
     assert not layer(*state(TREE, seed=31)).requires_grad
-    tau = InverseDynamics(ModelModule(model, learnable="mass"))(*state(TREE, seed=31))
-    assert tau.requires_grad                          # named learnable: no warning, a gradient
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                # named learnable: no warning, a gradient
+        tau = InverseDynamics(ModelModule(model, learnable="mass"))(*state(TREE, seed=31))
+    assert tau.requires_grad
 
 
 def test_layer_dtype_messages_name_what_to_convert():

@@ -621,6 +621,13 @@ def test_forward_dynamics_layer_in_q_coordinates_near_angle_two_pi():
     for analytical in (True, False):
         got = ForwardDynamics(model, coords="q", analytical_grad=analytical)(q, qdot, tau)
         assert float((got - qddot).abs().max()) < 1e-9
+    # the analytical backward there (its derivatives chain through the same jet): 1.3e-10
+    # from plain autograd when they recovered qdot from psi, 1.6e-14 now
+    x = [t.clone().requires_grad_() for t in (q, qdot, tau)]
+    w = torch.tensor([0.3, -0.7, 0.2, 0.9], dtype=F64)
+    g_a, g_p = (torch.autograd.grad((ForwardDynamics(model, coords="q", analytical_grad=a)(
+        *x) * w).sum(), x) for a in (True, False))
+    assert max(rb.rel_err(a, b) for a, b in zip(g_a, g_p)) < 1e-12
 
 
 def test_rollout_tau_batch_that_does_not_broadcast():

@@ -12,6 +12,7 @@ import numbers
 import operator
 import os
 import reprlib
+import sys
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -60,6 +61,20 @@ def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "q
             "broadcast: " + ", ".join(f"{n} {tuple(shapes[n].shape[:-1])}" for n in given)
             + f", model {tuple(model.param_batch)}") from None
     return q, qd, qdd, batch
+
+
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+
+def caller_stacklevel() -> int:
+    """The ``stacklevel`` for :func:`warnings.warn` that names the first caller outside this
+    package, whatever path inside it led to the warning (call it from the warning
+    function)."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(
+            _PACKAGE_DIR):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def check_flag(name: str, x) -> bool:
@@ -187,7 +202,8 @@ def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "i
     ndim = getattr(x, "ndim", None)
     if isinstance(x, str) or (ndim == 0 if ndim is not None else hasattr(type(x), "__index__")):
         return [look_up(name, x) if isinstance(x, str) else as_index(name, x, n, of)]
-    if isinstance(x, (set, frozenset, dict, bytes, bytearray)) or not hasattr(x, "__iter__"):
+    if isinstance(x, (set, frozenset, dict, bytes, bytearray, memoryview)) \
+            or not hasattr(x, "__iter__"):
         raise TypeError(f"{name} must be an index, a name or an ordered sequence of them, "
                         f"got {type(x).__name__}")
     return [look_up(f"{name}[{k}]", v) if isinstance(v, str)

@@ -28,7 +28,15 @@ import torch
 from torch import Tensor, nn
 
 from ._batching import forward_ad_active
-from ._checks import as_state, as_vector, check_flag, check_model, index_list
+from ._checks import (
+    as_state,
+    as_vector,
+    caller_stacklevel,
+    check_broadcast,
+    check_flag,
+    check_model,
+    index_list,
+)
 from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
 from .jacobians import (
     COORDS,
@@ -102,7 +110,8 @@ class ModelModule(nn.Module):
         if ignored:
             warnings.warn(f"ModelModule: model.{', model.'.join(ignored)} requires grad but "
                           "is copied as a buffer, so no gradient reaches it; name it in "
-                          "learnable=... to make it a Parameter of the module", stacklevel=2)
+                          "learnable=... to make it a Parameter of the module",
+                          stacklevel=caller_stacklevel())
         for name in PARAMS:
             t = getattr(model, name).detach().clone()
             if name in learnable:
@@ -245,12 +254,12 @@ def _q_coords_jacobian(model: Model, tangent, q: Tensor, qdot: Tensor, qddot: Te
     which loses digits near rotation angle 2 pi).  q (*B, nq), qdot, qddot (*B, nv) of one
     batch shape, expanded here to the batch that gravity, f_ext and the model's parameters
     add (the Jacobian's)."""
-    extra = [model.param_batch]
+    batch = as_state(model, q)[3]                          # the state's and the parameters'
     if gravity is not None:
-        extra.append(gravity.shape[:-1])
+        check_broadcast("gravity", gravity.shape[:-1], batch)
+        batch = torch.broadcast_shapes(batch, gravity.shape[:-1])
     if f_ext is not None:
-        extra.append(check_f_ext(model, f_ext, q.shape[:-1]).shape[:-2])
-    batch = torch.broadcast_shapes(q.shape[:-1], *extra)
+        batch = torch.broadcast_shapes(batch, check_f_ext(model, f_ext, batch).shape[:-2])
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
     groups = _rate_jets(model, q, qdot, qddot)
     return _to_q_coords(tangent(*_velocities(qdot, qddot, groups)), _coordinate_jet(groups))

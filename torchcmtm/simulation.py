@@ -227,9 +227,9 @@ def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau
     Returns:
         :class:`ForwardDynamicsDerivatives` ``(qdd, dq, dqd, dtau)``, the Jacobians
         ``(*B, nv, nv)``; ``qdd`` is ``psidot`` ("tangent") or ``qddot`` ("q").  ``dtau``
-        depends on q alone: where tau, gravity or f_ext add batch dimensions that q lacks
-        it is an expanded view, one matrix shared by those samples (``.clone()`` it before
-        writing into it).
+        depends on q and the model's parameters: where tau or f_ext add batch dimensions
+        that they lack it is an expanded view, one matrix shared by those samples
+        (``.clone()`` it before writing into it).
     """
     return _derivatives(model, q, qd, tau, gravity, f_ext, coords)[0]
 

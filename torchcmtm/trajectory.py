@@ -88,15 +88,16 @@ def _local_coefficients(degree: int, derivative: int) -> tuple[tuple[float, ...]
 
 
 def _as_time_vector(t: ArrayLike) -> Tensor:
-    """``t`` as a 1-d floating tensor: tensors as given, NumPy floating arrays in their own
-    dtype (copied), other sequences and numbers as float64."""
+    """``t`` as a 1-d floating tensor: tensors as given, NumPy float16/32/64 arrays in their
+    own dtype (copied, native byte order), other sequences, numbers and float widths as
+    float64."""
     if not isinstance(t, Tensor):
         arr = np.asarray(t)
-        if arr.dtype.kind in "iuO":
-            arr = arr.astype(np.float64)
-        elif arr.dtype.kind != "f":
+        if arr.dtype.kind not in "iuOf":
             raise TypeError(f"t must hold real sample times, got dtype {arr.dtype}")
-        t = torch.tensor(arr)
+        native = arr.dtype.newbyteorder("=")
+        keep = arr.dtype.kind == "f" and native in (np.float16, np.float32, np.float64)
+        t = torch.tensor(arr.astype(native if keep else np.float64))
     if not t.is_floating_point():
         raise TypeError(f"t must be a floating-point tensor, got dtype {t.dtype}")
     if t.ndim != 1:
