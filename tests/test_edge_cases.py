@@ -530,6 +530,19 @@ def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):
     assert torch.equal(g, g_ref)
 
 
+def test_gravity_and_f_ext_batches_that_conflict_are_named():
+    """With an unbatched state, gravity (3, 3) and f_ext (2, L, 6) gave torch's raw broadcast
+    error; f_ext is now checked against the batch that gravity adds."""
+    model = torch_model("ur5")
+    q, qd, qdd = random_state(model, seed=5)
+    gravity = torch.zeros(3, 3, dtype=torch.float64)
+    f_ext = torch.zeros(2, model.n_links, 6, dtype=torch.float64)
+    match = r"f_ext has batch shape \(2,\), which does not broadcast with the batch shape \(3,\)"
+    for fn in (tc.inverse_dynamics, tc.torque_jacobian, tc.joint_wrench_jacobian):
+        with pytest.raises(ValueError, match=match):
+            fn(model, q, qd, qdd, gravity=gravity, f_ext=f_ext)
+
+
 def test_selections_refuse_arrays_and_bytes_by_name():
     """NumPy arrays that are not integer scalars raised NumPy's own message, and bytes were
     read as a sequence of indices; a link name given as a joint names the link's joint."""

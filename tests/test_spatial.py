@@ -472,8 +472,13 @@ def test_quat_to_rotvec_does_not_depend_on_the_scale():
     non-unit quaternion with small w)."""
     quat = torch.tensor([0.288, -0.36, 0.384, 0.8], dtype=F64)
     want = 2 * math.atan2(float(quat[:3].norm()), float(quat[3]))
-    for scale in (1e-12, 1e-9, 1.0, 1e3):
-        assert abs(float(quat_to_rotvec(quat * scale).norm()) - want) < 1e-15
+    for scale in (1e-170, 1e-12, 1e-9, 1.0, 1e3, 1e155, 1e300):   # squares over/underflow
+        assert abs(float(quat_to_rotvec(quat * scale).norm()) - want) < 1e-15, scale
+    for scale in (1e-30, 1e20):
+        got = float(quat_to_rotvec((quat * scale).float()).norm())
+        assert abs(got - want) < 1e-6, scale
+    identity = torch.tensor([0.0, 0.0, 0.0, 0.01], dtype=torch.float16)
+    assert torch.equal(quat_to_rotvec(identity), torch.zeros(3, dtype=torch.float16))
     tiny = torch.tensor([0.48 * 9e-9, -0.6 * 9e-9, 0.64 * 9e-9, 3e-6], dtype=F64)
     want = 2 * math.atan2(9e-9, 3e-6)
     assert abs(float(quat_to_rotvec(tiny).norm()) / want - 1) < 1e-15

@@ -563,9 +563,13 @@ def test_numpy_float32_times_keep_their_precision():
     with pytest.raises(TypeError, match="t must hold real sample times"):
         bspline_basis(np.array(["0.1"]), 10)
     t64 = np.linspace(0.0, 0.6, 4)                     # other widths and byte orders: float64
-    for other in (t64.astype(np.longdouble), t64.astype(">f8"), t64.astype(np.int64)):
-        assert torch.equal(bspline_basis(other, 10), bspline_basis(torch.from_numpy(
-            t64.astype(other.dtype.newbyteorder("=")).astype(np.float64)), 10))
+    for other in (t64.astype(np.longdouble), t64.astype(">f8")):
+        assert torch.equal(bspline_basis(other, 10), bspline_basis(torch.from_numpy(t64), 10))
+    whole = bspline_basis(np.array([0, 1, 3]), 10, spacing=0.5)            # integers too
+    assert torch.equal(whole, bspline_basis(torch.tensor([0.0, 1.0, 3.0], dtype=F64), 10,
+                                            spacing=0.5))
+    with pytest.raises(TypeError, match="t must hold real sample times, got dtype object"):
+        bspline_basis([0.1, None], 10)                 # was read as NaN
 
 
 def test_coarse_time_dtypes_do_not_extrapolate_whole_segments():

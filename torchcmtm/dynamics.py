@@ -107,8 +107,12 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         ``f_joint`` equals ``data.f``.
     """
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
-    f_link = link_forces(model, kin.v, kin.vd, check_f_ext(model, f_ext, batch))
+    base_acc = base_acceleration(model, gravity, batch)
+    if base_acc is not None:                      # f_ext is checked against gravity's batch too
+        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
+    f_ext = check_f_ext(model, f_ext, batch)
+    kin = kinematics(model, q, qd, qdd, base_acc)
+    f_link = link_forces(model, kin.v, kin.vd, f_ext)
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
     return Dynamics(tau, f_joint, f_link, kin)

@@ -741,9 +741,10 @@ def _state_inputs(model: Model, vectors: dict[str, Tensor], batch: torch.Size, g
     """The checked base acceleration (from gravity) and external wrenches, the full batch
     shape and the (*B, n) ``vectors`` expanded to it (views): gravity and ``f_ext`` may carry
     batch dims the state lacks."""
-    g, f_ext = base_acceleration(model, gravity, batch), check_f_ext(model, f_ext, batch)
+    g = base_acceleration(model, gravity, batch)
     if g is not None:
         batch = torch.broadcast_shapes(batch, g.shape[:-1])
+    f_ext = check_f_ext(model, f_ext, batch)
     if f_ext is not None:
         batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
     return {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}, g, f_ext, batch

@@ -521,9 +521,16 @@ def quat_to_rotvec(quat: Tensor) -> Tensor:
     (angles below about 0.02 rad, a test relative to the scale) the factor is the series
     ``atan(sqrt(x)) / sqrt(x) = sum_k (-1)^k x^k / (2k + 1)`` (seven terms: exact in
     float64), times ``2 / w``, which keeps first and second derivatives exact and finite
-    at the identity, where ``|xyz|`` has none.
+    at the identity, where ``|xyz|`` has none.  Quaternions whose squares would overflow or
+    underflow are first scaled by a power of two (exact), so any normal floating-point
+    scale works.
     """
     quat = torch.where(quat[..., 3:] < 0, -quat, quat)
+    info = torch.finfo(quat.dtype)
+    m = quat.detach().abs().amax(-1, keepdim=True)
+    safe = (m > 1e4 * math.sqrt(info.tiny)) & (m < math.sqrt(info.max) / 4)
+    k = torch.where(safe | (m == 0), torch.zeros_like(m), torch.floor(torch.log2(m)))
+    quat = quat * torch.pow(2.0, -k)
     xyz, w = quat[..., :3], quat[..., 3]
     s2 = (xyz * xyz).sum(-1)
     small = s2 < 1e-4 * (w * w)

@@ -17,6 +17,8 @@ degree 4 spaced 0.1 s apart -- therefore spans exactly ``[0, 2]`` s.
 from __future__ import annotations
 
 import math
+import numbers
+import reprlib
 from collections.abc import Sequence
 from fractions import Fraction
 from functools import cache
@@ -89,12 +91,14 @@ def _local_coefficients(degree: int, derivative: int) -> tuple[tuple[float, ...]
 
 def _as_time_vector(t: ArrayLike) -> Tensor:
     """``t`` as a 1-d floating tensor: tensors as given, NumPy float16/32/64 arrays in their
-    own dtype (copied, native byte order), other sequences, numbers and float widths as
-    float64."""
+    own dtype (copied, native byte order), other float widths, integer arrays and
+    sequences of real numbers as float64."""
     if not isinstance(t, Tensor):
         arr = np.asarray(t)
-        if arr.dtype.kind not in "iuOf":
-            raise TypeError(f"t must hold real sample times, got dtype {arr.dtype}")
+        if arr.dtype.kind not in "iuOf" or (arr.dtype.kind == "O" and not all(
+                isinstance(v, numbers.Real) and not isinstance(v, bool) for v in arr.flat)):
+            raise TypeError(f"t must hold real sample times, got dtype {arr.dtype}"
+                            + (f": {reprlib.repr(t)}" if arr.dtype.kind == "O" else ""))
         native = arr.dtype.newbyteorder("=")
         keep = arr.dtype.kind == "f" and native in (np.float16, np.float32, np.float64)
         t = torch.tensor(arr.astype(native if keep else np.float64))
