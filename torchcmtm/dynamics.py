@@ -64,6 +64,21 @@ def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None) -> Tensor 
     return f_ext
 
 
+def check_loads(model: Model, gravity, f_ext, batch: torch.Size
+                ) -> tuple[Tensor | None, Tensor | None, torch.Size]:
+    """Gravity and external wrenches checked against ``batch`` (the state's and the model
+    parameters', or more) and against each other: returns the base acceleration
+    (:func:`~torchcmtm.kinematics.base_acceleration`, or None), ``f_ext`` (or None) and the
+    batch shape all of them broadcast to."""
+    base_acc = base_acceleration(model, gravity, batch)
+    if base_acc is not None:
+        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
+    f_ext = check_f_ext(model, f_ext, batch)
+    if f_ext is not None:
+        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    return base_acc, f_ext, batch
+
+
 def link_forces(model: Model, v: Tensor, vd: Tensor, f_ext: Tensor | None = None) -> Tensor:
     """Rigid-body equation (13): ``f = M vd - [v .]^T M v`` (minus external wrenches).
 
@@ -107,10 +122,7 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         ``f_joint`` equals ``data.f``.
     """
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    base_acc = base_acceleration(model, gravity, batch)
-    if base_acc is not None:                      # f_ext is checked against gravity's batch too
-        batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
-    f_ext = check_f_ext(model, f_ext, batch)
+    base_acc, f_ext, _ = check_loads(model, gravity, f_ext, batch)
     kin = kinematics(model, q, qd, qdd, base_acc)
     f_link = link_forces(model, kin.v, kin.vd, f_ext)
     f_joint = joint_forces(model, kin, f_link)
@@ -119,4 +131,4 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 __all__ = ["Dynamics", "inverse_dynamics", "link_forces", "joint_forces", "world_inertias",
-           "GRAVITY"]
+           "check_loads", "GRAVITY"]

@@ -54,12 +54,11 @@ from ._batching import (
 )
 from ._checks import as_state, as_vector, check_broadcast, constant_tensor, index_list
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
-from .dynamics import GRAVITY, check_f_ext
+from .dynamics import GRAVITY, check_loads
 from .kinematics import (
     Kinematics,
     WorldMotion,
     ancestor_sum,
-    base_acceleration,
     check_kinematics,
     subtree_sum,
     world_motion,
@@ -741,12 +740,7 @@ def _state_inputs(model: Model, vectors: dict[str, Tensor], batch: torch.Size, g
     """The checked base acceleration (from gravity) and external wrenches, the full batch
     shape and the (*B, n) ``vectors`` expanded to it (views): gravity and ``f_ext`` may carry
     batch dims the state lacks."""
-    g = base_acceleration(model, gravity, batch)
-    if g is not None:
-        batch = torch.broadcast_shapes(batch, g.shape[:-1])
-    f_ext = check_f_ext(model, f_ext, batch)
-    if f_ext is not None:
-        batch = torch.broadcast_shapes(batch, f_ext.shape[:-2])
+    g, f_ext, batch = check_loads(model, gravity, f_ext, batch)
     return {k: v.expand(batch + v.shape[-1:]) for k, v in vectors.items()}, g, f_ext, batch
 
 

@@ -32,12 +32,11 @@ from ._checks import (
     as_state,
     as_vector,
     caller_stacklevel,
-    check_broadcast,
     check_flag,
     check_model,
     index_list,
 )
-from .dynamics import GRAVITY, check_f_ext, inverse_dynamics
+from .dynamics import GRAVITY, check_f_ext, check_loads, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
@@ -254,12 +253,8 @@ def _q_coords_jacobian(model: Model, tangent, q: Tensor, qdot: Tensor, qddot: Te
     which loses digits near rotation angle 2 pi).  q (*B, nq), qdot, qddot (*B, nv) of one
     batch shape, expanded here to the batch that gravity, f_ext and the model's parameters
     add (the Jacobian's)."""
-    batch = as_state(model, q)[3]                          # the state's and the parameters'
-    if gravity is not None:
-        check_broadcast("gravity", gravity.shape[:-1], batch)
-        batch = torch.broadcast_shapes(batch, gravity.shape[:-1])
-    if f_ext is not None:
-        batch = torch.broadcast_shapes(batch, check_f_ext(model, f_ext, batch).shape[:-2])
+    batch = check_loads(model, gravity, f_ext,
+                        torch.broadcast_shapes(q.shape[:-1], model.param_batch))[2]
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
     groups = _rate_jets(model, q, qdot, qddot)
     return _to_q_coords(tangent(*_velocities(qdot, qddot, groups)), _coordinate_jet(groups))

@@ -843,9 +843,7 @@ class ModelBuilder:
         if child in self._frames:
             raise ValueError(f"add_joint {name!r}: link name {child!r} is already the name of "
                              "a frame (add_frame)")
-        if name in self._fixed_names:
-            raise ValueError(f"add_joint: joint name {name!r} is used twice (a fixed joint)")
-        if name in self._names:
+        if name in self._names or name in self._fixed_names:
             root = name == "root_joint" and self._types[0] == JointType.FREE
             raise ValueError(f"add_joint: joint name {name!r} is used twice"
                              + ("; it is the free joint of the floating root" if root else ""))

@@ -41,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
-from .dynamics import GRAVITY, check_f_ext, inverse_dynamics, world_inertias
+from .dynamics import GRAVITY, check_loads, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
     _coordinate_jet,
@@ -53,7 +53,7 @@ from .jacobians import (
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, base_acceleration, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .layers import (
     PARAMS,
     ModelModule,
@@ -113,20 +113,13 @@ def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
     return tau
 
 
-def _check_loads(model: Model, gravity, f_ext: Tensor | None, batch: torch.Size | None
-                 ) -> None:
-    """Gravity and f_ext checked against ``batch``, that of the state and the torques (the
-    inverse dynamics checks them against the state's alone; None: their own shapes only)."""
-    base_acceleration(model, gravity, batch)
-    check_f_ext(model, f_ext, batch)
-
-
 def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
                  f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
-    _check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
+    # against the torques' batch too (the inverse dynamics sees the state's alone)
+    check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
     dyn = inverse_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
     # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
     chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
@@ -343,7 +336,7 @@ def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
     _check_coords(coords)
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
-    _check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
+    check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
     gravity = _gravity_tensor(model, gravity)
     check_flag("analytical_grad", analytical_grad)
     if not _function_applies(analytical_grad, model, q, qd, tau, gravity, f_ext):
@@ -524,8 +517,8 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         def torque(k, q, qd):
             return tau[..., k, :]
     # checked before the steps, which may be none
-    _check_loads(model, gravity, f_ext, None if callable(tau) else
-                 torch.broadcast_shapes(batch, tau.shape[:-2]))
+    check_loads(model, gravity, f_ext, batch if callable(tau) else
+                torch.broadcast_shapes(batch, tau.shape[:-2]))
     qs, qds, qdds = [q], [qd], []
     for k in range(steps):
         qdd = forward_dynamics_ad(model, q, qd, torque(k, q, qd), gravity, f_ext,

@@ -23,7 +23,7 @@ from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _xml_core
 from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
 
-from ._checks import check_flag
+from ._checks import caller_stacklevel, check_flag
 
 __all__ = ["URDFError", "URDFJoint", "URDFLink", "URDFTree", "read_urdf", "SUPPORTED_JOINT_TYPES"]
 
@@ -110,19 +110,19 @@ def read_urdf(
     links = [_link(link, check_inertia, bad_inertia) for link in robot.links]
     if bad_inertia:
         warnings.warn("physically inconsistent inertias accepted (check_inertia=False): "
-                      + "; ".join(bad_inertia), UserWarning, stacklevel=2)
+                      + "; ".join(bad_inertia), UserWarning, stacklevel=caller_stacklevel())
     joints = [_joint(joint, mimic == "error") for joint in robot.joints]
     mimics = [j.name for j in robot.joints if j.mimic is not None and j.type != "fixed"]
     if mimics:
         warnings.warn(f"mimic joints are treated as independent joints: {', '.join(mimics)}",
-                      UserWarning, stacklevel=2)
+                      UserWarning, stacklevel=caller_stacklevel())
     root, ordered = _check_tree(links, joints)
     massless = [link.name for link in links if not link.has_inertial]
     if massless:
         warnings.warn(
             f"URDF links without <inertial> are treated as massless: {', '.join(massless)}",
             UserWarning,
-            stacklevel=2,
+            stacklevel=caller_stacklevel(),
         )
     return URDFTree(robot.name or "", root, {link.name: link for link in links}, ordered)
 
@@ -225,7 +225,8 @@ def _build_robot(root: etree._Element) -> Any:
         _xml_core.on_error, _xml_reflection.on_error = hooks
     kept = [n for n in notes if not n.startswith(_IGNORED_NOTES)]
     if kept:
-        warnings.warn("URDF parser notes: " + "; ".join(kept), UserWarning, stacklevel=3)
+        warnings.warn("URDF parser notes: " + "; ".join(kept), UserWarning,
+                      stacklevel=caller_stacklevel())
     return robot
 
 
