@@ -295,3 +295,16 @@ def test_nonadjacent_pairs_takes_numpy_integers():
     assert torch.equal(nonadjacent_pairs(np.int64(5), np.int32(2)), nonadjacent_pairs(5, 2))
     with pytest.raises(TypeError, match="n_points must be an int"):
         nonadjacent_pairs(np.float64(5.0))
+
+
+@pytest.mark.parametrize("call", [
+    lambda w: min_distance_penalty(torch.zeros(3, 3, dtype=F64), [[0, 1]], 0.5, weight=w),
+    lambda w: limit_penalty(torch.zeros(3, dtype=F64), -1.0, 1.0, weight=w),
+    lambda w: waypoint_penalty(torch.zeros(2, 3, dtype=F64), torch.zeros(3, dtype=F64), w),
+], ids=["min_distance", "limit", "waypoint"])
+@pytest.mark.parametrize("weight", [-1.0, "tensor"])
+def test_negative_weights_are_refused_by_every_penalty(call, weight):
+    """A negative weight (number or tensor) would turn a penalty into a reward."""
+    w = torch.tensor(-0.5, dtype=F64) if weight == "tensor" else weight
+    with pytest.raises(ValueError, match="weight must be finite and >= 0"):
+        call(w)

@@ -9,7 +9,7 @@ import pytest
 import robots as rb
 import torch
 
-from torchcmtm import Model, inverse_dynamics
+from torchcmtm import Model, frame_motion, inverse_dynamics
 from torchcmtm.spatial import A_matrix, motion_cross
 
 F64 = torch.float64
@@ -90,6 +90,16 @@ def test_batched_gravity():
     assert tau.shape == (2, model.nv)
     for k in range(2):
         close(tau[k], inverse_dynamics(model, q, qd, qdd, gravity=g[k]).tau, 1e-15)
+    # the kinematics carry the batch gravity adds, (*B, L, ...) as documented
+    kin, L = inverse_dynamics(model, q, qd, qdd, gravity=g).kin, model.n_links
+    assert kin.R.shape == kin.R_rel.shape == (2, L, 3, 3)
+    assert kin.p.shape == kin.p_rel.shape == (2, L, 3)
+    assert kin.v.shape == kin.vd.shape == (2, L, 6)
+    frame = sorted(model.frames)[0]
+    fm = frame_motion(model, kin, frame)
+    for k in range(2):
+        one = inverse_dynamics(model, q, qd, qdd, gravity=g[k]).kin
+        close(fm.vd[k], frame_motion(model, one, frame).vd, 1e-15)
 
 
 def test_kinematics_of_the_dynamics_include_gravity():

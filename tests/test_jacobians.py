@@ -22,6 +22,7 @@ from torch.func import jacfwd
 
 from torchcmtm import (
     JointType,
+    composite_blocks,
     forward_kinematics,
     inverse_dynamics,
     joint_wrench_jacobian,
@@ -31,7 +32,7 @@ from torchcmtm import (
     torque_vjp,
     velocity_from_qdot,
 )
-from torchcmtm.spatial import so3_exp, so3_log
+from torchcmtm.spatial import A_matrix, motion_cross, so3_exp, so3_log
 
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")
 
@@ -285,6 +286,24 @@ def test_q_coordinate_jacobians_equal_jacfwd(name, family):
         assert rb.rel_err(tan.dq, got.dq) > 1e-3
 
 
+@pytest.mark.parametrize(("gap", "tol"), [(1e-3, 2e-10), (1e-4, 2e-8)], ids=["1e-3", "1e-4"])
+def test_q_coordinate_functions_near_angle_two_pi(gap, tol):
+    """At rotation angle 2 pi - gap, where J_r becomes singular, the functions take
+    ``(q, psi, psidot)`` and recover qdot from psi: digits are lost, as README states
+    (measured here: 3.1e-11 and 1.9e-9 in dq), within these bounds; the layers, given qdot, stay at
+    rounding (test_layers.py)."""
+    _, _, model = rb.tree("serial_spherical", seed=62)
+    q, qdot, qddot = rb.random_state(model, 63)
+    r = q.view(-1, 3)
+    q = ((2 * torch.pi - gap) * r / torch.linalg.norm(r, dim=-1, keepdim=True)).flatten()
+    qd, qdd = body_rates(model, q, qdot, qddot)
+    ref = q_reference(model, family_function(model, "torque", q, GRAVITY, None), q, qdot, qddot)
+    got = torque_jacobian(model, q, qd, qdd, gravity=GRAVITY, coords="q")
+    errs = [rb.rel_err(a, b) for a, b in zip(got, ref)]
+    assert max(errs) < tol, errs
+    assert max(errs) > 1e-14                          # the loss the README describes is real
+
+
 @pytest.mark.parametrize("angle", [0.0, 1e-9], ids=["zero", "1e-9"])
 @pytest.mark.parametrize("coords", ["tangent", "q"])
 def test_spherical_joints_at_identity(angle, coords):
@@ -487,3 +506,74 @@ def test_torque_vjp_equals_weighted_rows_of_the_jacobian(coords):
         for v, J in zip(vjp, jac):
             ref = (g[:, None, :] @ J)[:, 0]
             assert torch.allclose(v, ref, rtol=1e-12, atol=1e-12 * ref.abs().max())
+
+
+# --- composite blocks, cotangent batches, derivatives of the Jacobian ------------------------
+
+
+@pytest.mark.parametrize("name", ["floating_branched", "branched_mixed"])
+def test_composite_blocks_equal_dense_subtree_sums_and_pinocchio(name):
+    """M^_j = sum_{k in C^(j)} A_k^-T M_k A_k^-1 (world frame), also Pinocchio's
+    ``data.oYcrb`` after ``crba`` (WORLD convention); G^_j = sum_k (D^w_k - M^w_k [nu_k .])
+    with D^w_k = d/dnu of -[nu .]^T M^w_k nu (jacfwd), and D^_j = G^_j + M^_j [nu_j .]."""
+    _, pm, model = rb.tree(name, seed=1)
+    q, qd, qdd = rb.random_state(model, 2)
+    kin = forward_kinematics(model, q, qd, qdd)
+    M, D, G = composite_blocks(model, kin)
+    A = A_matrix(kin.R, kin.p)                                   # (L, 6, 6)
+    Ainv = torch.linalg.inv(A)
+    Mw = Ainv.mT @ model.M() @ Ainv                              # world inertias
+    nu = (A @ kin.v[..., None])[..., 0]
+
+    def bias(v, Mk):
+        return -(motion_cross(v).mT @ (Mk @ v[..., None]))[..., 0]
+
+    Dw = torch.stack([jacfwd(bias)(nu[k], Mw[k]) for k in range(model.n_links)])
+    Gw = Dw - Mw @ motion_cross(nu)
+    sub = model.ancestors.T.to(F64)                              # sub[j, k]: k in C^(j)
+    M_ref = torch.einsum("jk,kab->jab", sub, Mw)
+    G_ref = torch.einsum("jk,kab->jab", sub, Gw)
+    close(M, M_ref, 1e-14)
+    close(G, G_ref, 1e-13)
+    close(D, G_ref + M_ref @ motion_cross(nu), 1e-13)
+    data = pm.createData()
+    pin.crba(pm, data, rb.pin_config(model, q), pin.Convention.WORLD)
+    oY = np.stack([np.array(data.oYcrb[i].matrix()) for i in range(1, pm.njoints)])
+    close(M, oY, 1e-13)
+
+
+def test_torque_vjp_with_batched_cotangents_on_one_state():
+    """grad (3, nv) against an unbatched state: each row is g_k @ torque_jacobian."""
+    _, _, model = rb.tree("floating_branched", seed=1)
+    q, qd, qdd = rb.random_state(model, 5)
+    g = torch.randn(3, model.nv, generator=torch.Generator().manual_seed(6), dtype=F64)
+    J = torque_jacobian(model, q, qd, qdd)
+    for v, b in zip(torque_vjp(model, q, qd, qdd, g), J):
+        assert v.shape == (3, model.nv)
+        close(v, g @ b, 1e-13)
+
+
+@pytest.mark.parametrize("which", ["f_ext", "gravity", "mass"])
+def test_torque_jacobian_is_differentiable_in_loads_and_parameters(which):
+    """With f_ext, gravity or a model parameter requiring grad, the Jacobian is built with
+    autograd history (the preallocated output has none); the gradient of a weighted sum of
+    its entries equals central differences."""
+    _, _, model = rb.tree("floating_branched", seed=1)
+    q, qd, qdd = rb.random_state(model, 8)
+    gen = torch.Generator().manual_seed(9)
+    x0 = {"f_ext": wrenches(model, 9), "gravity": torch.tensor(GRAVITY, dtype=F64),
+          "mass": model.mass.clone()}
+    weights = [torch.randn(model.nv, model.nv, generator=gen, dtype=F64) for _ in range(3)]
+
+    def total(x):
+        kw = {**x0, which: x}
+        J = torque_jacobian(model.replace(mass=kw["mass"]), q, qd, qdd, gravity=kw["gravity"],
+                            f_ext=kw["f_ext"])
+        return sum((w * b).sum() for w, b in zip(weights, J))
+
+    x = x0[which].clone().requires_grad_()
+    (grad,) = torch.autograd.grad(total(x), x)
+    d = torch.randn(x.shape, generator=gen, dtype=F64)
+    eps = 1e-6
+    fd = (total(x0[which] + eps * d) - total(x0[which] - eps * d)) / (2 * eps)
+    assert abs(float((grad * d).sum() - fd)) <= 1e-7 * max(1.0, abs(float(fd)))

@@ -301,12 +301,45 @@ def test_inputs_are_not_mutated():
 
 
 def test_gradients_flow_to_inputs_and_parameters():
+    """Gradients of a weighted sum of the kinematics w.r.t. the state and the joint offsets
+    equal central differences along random directions."""
     model = rb.torch_model("ur5")
-    q, qd, qdd = (x.requires_grad_(True) for x in rb.random_state(model, 17))
-    kin = forward_kinematics(model, q, qd, qdd)
-    (kin.p.sum() + kin.v.sum() + kin.vd.sum()).backward()
-    for x in (q, qd, qdd):
-        assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    state = rb.random_state(model, 17)
+    gen = torch.Generator().manual_seed(18)
+    kin0 = forward_kinematics(model, *state)
+    w = [torch.randn(x.shape, generator=gen, dtype=torch.float64) for x in
+         (kin0.R, kin0.p, kin0.v, kin0.vd)]
+
+    def total(q, qd, qdd, p_off):
+        kin = forward_kinematics(model.replace(p_off=p_off), q, qd, qdd)
+        return sum((a * b).sum() for a, b in zip(w, (kin.R, kin.p, kin.v, kin.vd)))
+
+    x0 = [*state, model.p_off]
+    x = [t.clone().requires_grad_() for t in x0]
+    grads = torch.autograd.grad(total(*x), x)
+    for i, g in enumerate(grads):
+        d = torch.randn(x0[i].shape, generator=gen, dtype=torch.float64)
+        plus, minus = ([t + s * 1e-6 * d if k == i else t for k, t in enumerate(x0)]
+                       for s in (1, -1))
+        fd = (total(*plus) - total(*minus)) / 2e-6
+        assert abs(float((g * d).sum() - fd)) <= 1e-7 * max(1.0, abs(float(fd)))
+
+
+def test_tree_sums_under_vmap_match_the_ancestor_table():
+    """Under torch.func transforms the tree sums take their out-of-place branch; it equals
+    the definitions with the model's ancestor table, as the in-place branch does."""
+    from torchcmtm.kinematics import ancestor_sum, subtree_sum
+
+    model = rb.tree("floating_branched")[0]
+    L = model.n_links
+    x = torch.randn(3, L, 7, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    anc = model.ancestors.to(torch.float64)                        # anc[j, k]: k in P^(j)
+    for fn, table in ((lambda y: subtree_sum(model, y, -2), anc.T),
+                      (lambda y: ancestor_sum(model, y, -2), anc - torch.eye(L)),
+                      (lambda y: ancestor_sum(model, y, -2, inclusive=True), anc)):
+        want = torch.einsum("jk,bkf->bjf", table.to(torch.float64), x)
+        assert rb.rel_err(torch.func.vmap(fn)(x), want) <= 1e-15
+        assert rb.rel_err(fn(x), want) <= 1e-15
 
 
 BAD_INPUTS = {

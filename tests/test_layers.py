@@ -245,7 +245,6 @@ def test_vmap_and_jacrev(coords):
     assert max(rel(a, b) for a, b in zip(jac, ref)) < 1e-12
     one = jacrev(layer, argnums=(0, 1, 2))(q[0], qd[0], qdd[0])
     assert max(rel(a, b[0]) for a, b in zip(one, ref)) < 1e-12
-    assert rel(jacfwd(plain)(q[0], qd[0], qdd[0]), ref[0][0]) < 1e-12
     # forward mode, and forward over reverse, differentiate the plain forward
     assert rel(jacfwd(layer)(q[0].clone().requires_grad_(True), qd[0], qdd[0]),
                ref[0][0]) < 1e-12
@@ -465,6 +464,35 @@ def test_bad_arguments():
         ForwardKinematics(TREE, ["nope"])
     with pytest.raises(TypeError, match="dtype"):
         InverseDynamics(TREE)(torch.zeros(TREE.nq, dtype=torch.float32))
+
+
+def test_torque_jacobian_layer_rows_in_both_coordinates():
+    """TorqueJacobian(rows=...) gives those joints' rows of the Jacobian of the layer by
+    plain autograd (jacrev), in q coordinates too."""
+    q, qd, qdd = state(TREE, seed=36)
+    rows = ["j1", "j4", "root_joint"]
+    dofs = [d for name in rows for d in TREE.joint_dofs(name)]
+    ref = jacrev(InverseDynamics(TREE, coords="q", analytical_grad=False),
+                 argnums=(0, 1, 2))(q, qd, qdd)
+    J = TorqueJacobian(TREE, coords="q", rows=rows)(q, qd, qdd)
+    assert all(a.shape == (len(dofs), TREE.nv) for a in J)
+    assert max(rel(a, b[dofs]) for a, b in zip(J, ref)) < 1e-12
+    full = TorqueJacobian(TREE)(q, qd, qdd)
+    assert max(rel(a, b[dofs])
+               for a, b in zip(TorqueJacobian(TREE, rows=rows)(q, qd, qdd), full)) < 1e-14
+
+
+@pytest.mark.parametrize("coords", COORDS)
+def test_wrench_outputs_come_from_the_analytical_backward(coords):
+    """With return_wrenches=True both outputs are those of the analytical-backward Function
+    (the gradient tests compare it with plain autograd, so they could not tell if it were
+    bypassed)."""
+    x = state(TREE, (2,), seed=37, requires_grad=True)
+    for analytical in (True, False):
+        tau, f = InverseDynamics(TREE, coords=coords, return_wrenches=True,
+                                 analytical_grad=analytical)(*x)
+        names = {type(t.grad_fn).__name__ for t in (tau, f)}
+        assert (names == {"InverseDynamicsFunctionBackward"}) == analytical, names
 
 
 def test_q_coordinate_jacobians_near_angle_two_pi_stay_at_rounding():

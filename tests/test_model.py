@@ -890,3 +890,88 @@ def test_structure_table_cache_is_bounded(monkeypatch):
     assert len(model_module._STRUCTURES) == 2
     keys = [key for key, _ in model_module._STRUCTURES.items()]
     assert [k[0] for k in keys] == [m.parents for m in models[1:]]
+
+
+LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
+
+
+@pytest.mark.parametrize("name", list(rb.ROBOT_FILES))
+def test_both_loaders_give_the_same_limits(name):
+    """from_urdf (the library's parser) and from_pinocchio (Pinocchio's parser, read at its
+    idx_q / idx_v, which differ past a free root) agree on every DoF's limits."""
+    floating = rb.ROBOT_FILES[name][1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        ours = Model.from_urdf(rb.urdf_path(name), floating_base=floating)
+    theirs = rb.torch_model(name)
+    for key in LIMITS:
+        assert getattr(ours, key).shape == (ours.nv,)
+        assert torch.equal(getattr(ours, key), getattr(theirs, key)), key
+    assert torch.isfinite(ours.v_limit).sum() >= 6 and torch.isfinite(ours.q_upper).sum() >= 6
+
+
+_UNIT = '<inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/>'
+LIMITS_URDF = f"""<robot name="lim">
+ <link name="base"><inertial><mass value="1"/>{_UNIT}</inertial></link>
+ <link name="l1"><inertial><mass value="1"/>{_UNIT}</inertial></link>
+ <link name="l2"><inertial><mass value="1"/>{_UNIT}</inertial></link>
+ <link name="l3"><inertial><origin xyz="0.1 0 0"/><mass value="1"/>{_UNIT}</inertial></link>
+ <joint name="a" type="continuous"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+  <limit effort="11" velocity="2.5"/></joint>
+ <joint name="b" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0.3 0 0"/>
+  <axis xyz="0 1 0"/><limit lower="-1.2" upper="0.7" effort="7" velocity="3"/></joint>
+ <joint name="c" type="prismatic"><parent link="l2"/><child link="l3"/><origin xyz="0 0 0.2"/>
+  <axis xyz="1 0 0"/><limit lower="-0.1" upper="0.4" effort="40" velocity="0.5"/></joint>
+</robot>"""
+
+
+def test_limits_of_a_small_urdf():
+    """Both loaders give the limits written in the file (distinct values, so that a swap
+    shows; the continuous joint is unbounded in position and shifts Pinocchio's idx_q)."""
+    inf = math.inf
+    want = ([-inf, -1.2, -0.1], [inf, 0.7, 0.4], [2.5, 3.0, 0.5], [11.0, 7.0, 40.0])
+    for model in (Model.from_urdf(LIMITS_URDF),
+                  Model.from_pinocchio(pin.buildModelFromXML(LIMITS_URDF))):
+        for key, ref in zip(LIMITS, want):
+            assert getattr(model, key).tolist() == ref, key
+
+
+def test_model_to_converts_every_limit():
+    model = Model.from_urdf(LIMITS_URDF)
+    m32 = model.to(torch.float32)
+    for name in LIMITS:
+        t = getattr(m32, name)
+        assert t.dtype == torch.float32, name
+        assert torch.equal(t, getattr(model, name).float()), name
+
+
+def test_model_constructor_checks_the_limit_shapes():
+    """A limit tensor of the wrong length (e.g. read at the wrong index) is refused."""
+    model = Model.from_urdf(LIMITS_URDF)
+    args = (model.joint_names, model.link_names, model.parents, model.joint_types, model.axis,
+            model.R_off, model.p_off, model.mass, model.com, model.inertia)
+    with pytest.raises(ValueError, match=r"Model: v_limit must be a tensor of shape \(nv,\) "
+                                         r"= \(3,\), got \(2,\)"):
+        Model(*args, v_limit=model.v_limit[:2])
+    with pytest.raises(ValueError, match=r"q_lower must be a tensor .* got list"):
+        Model(*args, q_lower=[0.0, 0.0, 0.0])
+
+
+def test_model_module_keeps_continuous_joints():
+    """The Model a layer rebuilds keeps the continuous flags: its Pinocchio configuration has
+    Pinocchio's width (cos, sin of the continuous joint) and gives Pinocchio's poses."""
+    from torchcmtm.layers import ModelModule
+
+    model = Model.from_urdf(LIMITS_URDF)
+    pm = pin.buildModelFromXML(LIMITS_URDF)
+    rebuilt = ModelModule(model).model()
+    assert rebuilt.continuous == model.continuous == (True, False, False)
+    q = torch.tensor([2.5, -0.4, 0.2], dtype=torch.float64)
+    qp = rebuilt.q_to_pinocchio(q)
+    assert qp.shape == (pm.nq,) == (4,)
+    data = pm.createData()
+    pin.forwardKinematics(pm, data, qp.numpy())
+    kin = forward_kinematics(rebuilt, q)
+    for i in range(1, pm.njoints):
+        np.testing.assert_allclose(kin.R[i - 1].numpy(), data.oMi[i].rotation, atol=1e-14)
+        np.testing.assert_allclose(kin.p[i - 1].numpy(), data.oMi[i].translation, atol=1e-14)

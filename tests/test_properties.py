@@ -122,6 +122,29 @@ def test_chunked_batches_equal_unchunked(model, seed):
         assert torch.allclose(a, b, rtol=1e-14, atol=1e-13)
 
 
+def test_chunks_take_their_own_robots_parameters():
+    """Seven robots (batched masses and centres of mass) at seven states in chunks of 3:
+    each chunk evaluates its own robots, equal to the unchunked call and to one call per
+    robot, for the Jacobian and the vector-Jacobian product."""
+    model = build_torch(random_spec(["revolute", "spherical", "prismatic", "revolute"],
+                                    [-1, 0, 1, 1], seed=8, floating=True, n_frames=0))
+    g = torch.Generator().manual_seed(5)
+    mass = model.mass * (0.5 + torch.rand(7, model.n_links, generator=g, dtype=torch.float64))
+    com = model.com + 0.05 * torch.randn(7, model.n_links, 3, generator=g, dtype=torch.float64)
+    robots = model.replace(mass=mass, com=com)
+    q, qd, qdd = random_state(model, 6, batch=(7,))
+    w = torch.randn(7, model.nv, generator=g, dtype=torch.float64)
+    for fn in (lambda m, c: tc.torque_jacobian(m, q, qd, qdd, chunk_size=c),
+               lambda m, c: tc.torque_vjp(m, q, qd, qdd, w, chunk_size=c)):
+        for a, b in zip(fn(robots, 3), fn(robots, None)):
+            assert torch.allclose(a, b, rtol=1e-14, atol=1e-13)
+    J = tc.torque_jacobian(robots, q, qd, qdd, chunk_size=3)
+    for k in range(7):
+        one = tc.torque_jacobian(model.replace(mass=mass[k], com=com[k]), q[k], qd[k], qdd[k])
+        for a, b in zip(J, one):
+            assert torch.allclose(a[k], b, rtol=1e-13, atol=1e-12)
+
+
 @pytest.mark.parametrize("coords", ["tangent", "q"])
 def test_joint_wrench_jacobian_rows_match_full(coords):
     model = build_torch(random_spec(["spherical", "revolute", "prismatic", "spherical"],

@@ -37,6 +37,30 @@ def test_parameters_match_to_dynamic_parameters(name):
     close(inertial_parameters(model), ref, 1e-15)
 
 
+def test_inertia_from_parameters_gradient_is_finite_at_zero_mass():
+    """A massless link takes the c = 0 branch; the other branch (h / m) must not put NaN
+    into the gradient, as it is masked out of the value: there d c / d pi = 0 and the
+    inertia is the identity map of its entries; the massive link's gradient is jacfwd's."""
+    pi = torch.zeros(2, 10, dtype=torch.float64)
+    pi[0] = torch.tensor([2.0, 0.2, -0.4, 0.6, 1.0, 0.1, 2.0, 0.2, 0.3, 3.0],
+                         dtype=torch.float64)
+    pi[1, 4], pi[1, 6], pi[1, 9] = 1.0, 2.0, 3.0                       # m = 0, h = 0
+    pi = pi.flatten().requires_grad_()
+    _, c, inertia = inertia_from_parameters(pi)
+    (grad,) = torch.autograd.grad(c.sum() + inertia.sum(), pi)
+    assert torch.isfinite(grad).all()
+    # d sum(I) / d(Ixx, Ixy, Iyy, Ixz, Iyz, Izz): 1 on the diagonal, 2 off it
+    expected = torch.tensor([0, 0, 0, 0, 1, 2, 1, 2, 2, 1], dtype=torch.float64)
+    assert torch.equal(grad[10:], expected)
+
+    def massive(p):
+        _, c_, I_ = inertia_from_parameters(torch.cat((p, pi[10:].detach())))
+        return c_.sum() + I_.sum()
+
+    torch.testing.assert_close(grad[:10], jacfwd(massive)(pi[:10].detach()), rtol=1e-14,
+                               atol=1e-14)
+
+
 def test_inertia_from_parameters_round_trip():
     model = rb.torch_model("talos_reduced")
     m, c, inertia = inertia_from_parameters(inertial_parameters(model))

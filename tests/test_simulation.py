@@ -124,7 +124,7 @@ def test_derivatives_match_compute_aba_derivatives(name, with_fext):
     else:
         pin.computeABADerivatives(*args)
     d = forward_dynamics_derivatives(model, q, qd, tau, f_ext=f)
-    close(d.qdd, forward_dynamics(model, q, qd, tau, f_ext=f), 0)
+    close(d.qdd, data.ddq, 1e-12)
     close(d.dq, data.ddq_dq, 1e-12)
     close(d.dqd, data.ddq_dv, 1e-12)
     close(d.dtau, sym(data.Minv), 1e-13)
@@ -240,9 +240,12 @@ def test_float32_smoke():
     q, qd, tau = rb.random_state(model, 13)
     out = forward_dynamics(m32, q.float(), qd.float(), tau.float())
     assert out.dtype == torch.float32
-    close(out, forward_dynamics(model, q, qd, tau), 1e-3)
+    close(out, forward_dynamics(model, q, qd, tau), 1e-4)            # measured 1.3e-5
     d = forward_dynamics_derivatives(m32, q.float(), qd.float(), tau.float())
-    assert d.dq.dtype == torch.float32 and torch.isfinite(d.dq).all()
+    ref = forward_dynamics_derivatives(model, q, qd, tau)
+    assert d.dq.dtype == torch.float32
+    for a, b in zip((d.dq, d.dqd, d.dtau), (ref.dq, ref.dqd, ref.dtau)):
+        close(a, b, 1e-4)                                             # measured <= 2.1e-5
 
 
 def test_argument_errors():
@@ -417,18 +420,26 @@ def test_rollout_energy_of_a_double_pendulum_over_one_swing():
     assert (err_explicit > 5 * err).all(), (err, err_explicit)
 
 
-def test_rollout_matches_pinocchio_scheme():
-    """The same semi-implicit scheme with pin.aba and pin.integrate (free-flyer solo12)."""
-    pm, model = rb.cached_pin_model("solo12"), rb.torch_model("solo12")
+@pytest.mark.parametrize("loads", [False, True], ids=["earth_gravity", "gravity_and_f_ext"])
+def test_rollout_matches_pinocchio_scheme(loads):
+    """The same semi-implicit scheme with pin.aba and pin.integrate (free-flyer solo12);
+    with a tilted gravity and constant external wrenches, set on Pinocchio's side too."""
+    pm, model = pin.Model(rb.cached_pin_model("solo12")), rb.torch_model("solo12")
     q0, qd0, _ = rb.random_state(model, 29)
     g = torch.Generator().manual_seed(30)
     steps, dt = 40, 5e-3
     tau = torch.randn(steps, model.nv, generator=g, dtype=F64)
-    traj = rollout(model, q0, qd0, tau, dt)
+    kw, forces = {}, ()
+    if loads:
+        gravity = torch.tensor([0.8, -0.5, -4.0], dtype=F64)
+        f_ext = 0.1 * torch.randn(model.n_links, 6, generator=g.manual_seed(31), dtype=F64)
+        pm.gravity = pin.Motion(rb.np64(gravity), np.zeros(3))
+        kw, forces = dict(gravity=gravity, f_ext=f_ext), (rb.pin_forces(f_ext),)
+    traj = rollout(model, q0, qd0, tau, dt, **kw)
     data = pm.createData()
     qp, v = rb.pin_config(model, q0), rb.np64(qd0)
     for k in range(steps):
-        a = pin.aba(pm, data, qp, v, rb.np64(tau[k]))
+        a = pin.aba(pm, data, qp, v, rb.np64(tau[k]), *forces)
         v = v + dt * a
         qp = pin.integrate(pm, qp, dt * v)
         close(traj.qdd[k], a, 1e-11)
@@ -640,3 +651,58 @@ def test_rollout_tau_batch_that_does_not_broadcast():
         rollout(model, q0, qd0, lambda k, q, qd: torch.zeros(3, 2, dtype=F64), 1e-2, n_steps=2)
     traj = rollout(model, q0[:1], qd0[:1], torch.zeros(3, 4, 2, dtype=F64), 1e-2)
     assert traj.q.shape == (3, 5, 2)
+
+
+def test_singular_mass_matrix_gives_nan_and_leaves_other_samples():
+    """A DoF that moves no mass makes M singular: that sample's accelerations are all NaN (as
+    documented), while a regular sample of the same parameter batch is finite and inverts
+    the inverse dynamics."""
+    b = ModelBuilder()
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "revolute", axis=(0, 0, 1), mass=1.0, com=(0.5, 0, 0),
+                inertia=torch.eye(3, dtype=F64) * 1e-2)
+    b.add_joint("j2", "l1", "l2", "revolute", axis=(0, 1, 0), p=(1, 0, 0))
+    base = b.build()
+    # sample 0: link 2 massless (singular M); sample 1: link 2 with mass and inertia
+    mass = torch.tensor([[1.0, 0.0], [1.0, 0.5]], dtype=F64)
+    com = base.com.clone()
+    com[1] = torch.tensor([0.3, 0.0, 0.1], dtype=F64)
+    inertia = base.inertia.expand(2, -1, -1, -1).clone()
+    inertia[1, 1] = torch.eye(3, dtype=F64) * 1e-2
+    model = base.replace(mass=mass, com=com, inertia=inertia)
+    q, qd, tau = (torch.tensor(x, dtype=F64) for x in ([0.3, -0.2], [0.4, 0.1], [1.0, 0.5]))
+    qdd = forward_dynamics(model, q, qd, tau)
+    assert torch.isnan(qdd[0]).all(), qdd
+    assert torch.isfinite(qdd[1]).all()
+    one = base.replace(mass=mass[1], com=com, inertia=inertia[1])
+    close(inverse_dynamics(one, q, qd, qdd[1]).tau, tau, 1e-13)
+
+
+def _graph_names(t: torch.Tensor) -> set[str]:
+    """Names of the autograd nodes that ``t`` depends on."""
+    seen, todo, names = set(), [t.grad_fn], set()
+    while todo:
+        fn = todo.pop()
+        if fn is None or fn in seen:
+            continue
+        seen.add(fn)
+        names.add(type(fn).__name__)
+        todo.extend(f for f, _ in fn.next_functions)
+    return names
+
+
+def test_rollout_analytical_grad_uses_the_analytical_backward():
+    """analytical_grad=True puts the forward-dynamics Function in the rollout's graph (False
+    does not), with the same gradient: the gradient tests alone could not tell if the
+    analytical backward were bypassed."""
+    _, _, model = rb.tree("serial_spherical", seed=2)
+    q0, qd0, _ = rb.random_state(model, 3)
+    q0.requires_grad_()
+    tau = torch.zeros(4, model.nv, dtype=F64)
+    grads = []
+    for analytical in (True, False):
+        traj = rollout(model, q0, qd0, tau, 1e-2, analytical_grad=analytical)
+        names = _graph_names(traj.q[-1])
+        assert ("ForwardDynamicsFunctionBackward" in names) == analytical, names
+        grads.append(torch.autograd.grad(traj.q[-1].square().sum(), q0)[0])
+    close(*grads, 1e-12)

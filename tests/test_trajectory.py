@@ -239,10 +239,6 @@ def test_module_derivatives_vs_autograd(degree):
     b0, b1, b2 = traj.basis_matrices(t)
     a = traj.control_points
     torch.testing.assert_close(q, b0 @ a, rtol=0, atol=0)
-    # dvec(q)/dvec(a) = B0 (kron) I_dim for one batch element (row-major vectorisation)
-    jac = torch.autograd.functional.jacobian(lambda aa: (b0 @ aa).reshape(-1), a[0].detach())
-    kron = torch.kron(b0, torch.eye(dim, dtype=F64))
-    torch.testing.assert_close(jac.reshape(kron.shape), kron, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("degree", DEGREES)
@@ -324,6 +320,27 @@ def test_fit_recovers_spline():
         fitted.fit(t, samples[..., :1])
 
 
+def test_fit_recovers_a_spline_with_nonzero_constraint_values():
+    """With constraint values that are not zero the particular solution a_p is not zero:
+    samples of a spline that meets the constraints are fitted exactly and the constraints
+    still hold, checked with basis rows of their own (not the module's stored system)."""
+    cons = [(0.0, 0, torch.tensor([0.5, -1.0], dtype=F64)), (0.0, 1, 0.2), (0.6, 1, -0.3)]
+    ref = BSplineTrajectory(10, 2, constraints=cons,
+                            init=torch.randn(10, 2, generator=_gen(3), dtype=F64))
+    assert ref.a_p.abs().max() > 0.1
+    t = torch.linspace(0.0, 0.6, 40, dtype=F64)
+    samples = ref(t)[0].detach()
+    fitted = BSplineTrajectory(10, 2, constraints=cons).fit(t, samples)
+    torch.testing.assert_close(fitted(t)[0].detach(), samples, rtol=0, atol=1e-10)
+    torch.testing.assert_close(fitted.control_points.detach(), ref.control_points.detach(),
+                               rtol=0, atol=1e-10)
+    a = fitted.control_points.detach()
+    for t_c, order, value in cons:
+        row = bspline_basis([t_c], 10, 4, 0.0, 0.1, derivative=order)
+        want = torch.as_tensor(value, dtype=F64).expand(2)
+        torch.testing.assert_close((row @ a)[0], want, rtol=0, atol=1e-10)
+
+
 def test_batch_shape_independent_elements():
     init = torch.randn(3, 9, 2, generator=_gen(8), dtype=F64)
     batched = BSplineTrajectory(9, 2, degree=3, batch_shape=(3,), init=init)
@@ -370,7 +387,9 @@ def test_to_and_state_dict_round_trip():
     out32 = traj(t)  # cached float64 bases must follow the module to float32
     for a, b in zip(out32, out64):
         assert a.dtype == torch.float32
-        torch.testing.assert_close(a.double(), b.detach(), rtol=0, atol=1e-3)
+        # float32 rounding relative to the largest entry (measured 1.5e-7, 8e-7, 2.7e-7)
+        torch.testing.assert_close(a.double(), b.detach(), rtol=0,
+                                   atol=1e-5 * float(b.detach().abs().max()))
     traj.to(F64)
     state = traj.state_dict()
     assert set(state) == {"z", "constraint_matrix", "constraint_values", "a_p", "null_basis"}

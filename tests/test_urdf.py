@@ -397,6 +397,9 @@ INVALID = {
     "nan_inertia": (two_links(ixy="nan"), "link 'b' <inertia>: expected finite"),
     "negative_mass": (robot(link("a", mass="-0.1")), "link 'a': mass must be >= 0"),
     "not_psd": (two_links(ixy="2"), "link 'b': inertia matrix must be positive semi-definite"),
+    # within the triangle rule's slack (1e-9 relative), outside the PSD tolerance (1e-12)
+    "slightly_negative_moment": (two_links(ixx="-1e-10"),
+                                 "link 'b': inertia matrix must be positive semi-definite"),
     "triangle": (two_links(izz="2.001"), "link 'b': principal moments .* triangle inequality"),
     "no_inertia_element": (
         robot('<link name="a"><inertial><mass value="1"/></inertial></link>'),
@@ -410,6 +413,11 @@ INVALID = {
         two_links(
             joint("j", "a", "b", body='<limit effort="1" velocity="1" lower="2" upper="1"/>')
         ),
+        "joint 'j': limit lower=2.0 is greater than upper=1.0",
+    ),
+    "prismatic_lower_above_upper": (
+        two_links(joint("j", "a", "b", "prismatic",
+                        body='<limit effort="1" velocity="1" lower="2" upper="1"/>')),
         "joint 'j': limit lower=2.0 is greater than upper=1.0",
     ),
     # Python's float() reads these; URDF parsers in C++ (urdfdom) refuse them

@@ -278,6 +278,14 @@ class Model:
         self._build_tables()                                # nv, v_start, link_nv, ...
         self.nq = self.nv
 
+        for key, limit in (("q_lower", q_lower), ("q_upper", q_upper), ("v_limit", v_limit),
+                           ("tau_limit", tau_limit)):
+            if limit is not None and (not isinstance(limit, Tensor)
+                                      or tuple(limit.shape) != (self.nv,)):
+                got = tuple(limit.shape) if isinstance(limit, Tensor) else type(limit).__name__
+                raise ValueError(f"Model: {key} must be a tensor of shape (nv,) = ({self.nv},), "
+                                 f"got {got}")
+
         def unbounded(sign: float) -> Tensor:          # one tensor per limit: none aliases
             return torch.full((self.nv,), sign * math.inf, dtype=axis.dtype, device=axis.device)
 
