@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import datetime
 import hashlib
+import importlib.metadata
 import json
 import math
 import os
@@ -169,6 +170,10 @@ def machine_info(device: torch.device | str = "cpu") -> dict:
         info["pinocchio_version"] = pinocchio.__version__
     except ImportError:
         info["pinocchio_version"] = None
+    try:
+        info["adam_version"] = importlib.metadata.version("adam-robotics")
+    except importlib.metadata.PackageNotFoundError:
+        info["adam_version"] = None
     if torch.device(device).type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(torch.device(device))
     return info

@@ -37,9 +37,11 @@ def seconds(x: float) -> str:
 
 
 def source(meta: dict) -> str:
+    lib = meta["torchcmtm"]
+    dirty = " with uncommitted changes" if lib["git_dirty_files"] else ""
     return (f"{meta['cpu_model']}, {meta['cpu_count']} cores, {meta['torch_threads']} torch "
             f"threads, torch {meta['torch_version']}, {meta['date_utc'][:10]}, load average "
-            f"{meta['loadavg_at_start'][0]:.1f} at start")
+            f"{meta['loadavg_at_start'][0]:.1f} at start, torchcmtm at {lib['git_head']}{dirty}")
 
 
 def fig2(data: dict) -> str:
