@@ -430,7 +430,8 @@ def test_compiled_subtree_and_ancestor_sums_equal_the_level_sums(name):
 @pytest.mark.parametrize("name", ["serial_spherical", "branched_mixed", "floating_branched"])
 def test_world_motion_equals_the_local_kinematics_seen_from_the_world(name):
     """world_motion's path sums equal A_j applied to the local recursion's twists (eqs. 46,
-    48), with a base acceleration, on trees with spherical and free joints."""
+    48), with a base acceleration, on trees with spherical and free joints; world_motion
+    takes positions and twists about the first link's origin."""
     from torchcmtm.kinematics import base_acceleration, kinematics, world_motion
     from torchcmtm.spatial import A_vec
 
@@ -439,7 +440,8 @@ def test_world_motion_equals_the_local_kinematics_seen_from_the_world(name):
     g = base_acceleration(model, (0.4, -0.3, -9.81))
     kin, wm = kinematics(model, q, qd, qdd, g), world_motion(model, q, qd, qdd, g)
     close(wm.R, kin.R, 1e-15)
-    close(wm.p, kin.p, 1e-15)
+    p = kin.p - kin.p[..., :1, :]
+    close(wm.p, p, 1e-15)
     for got, local in ((wm.nu, kin.v), (wm.alpha, kin.vd), (wm.sigma, kin.v_rel),
                        (wm.varsigma, kin.a_rel)):
-        close(got, A_vec(kin.R, kin.p, local), 1e-13)
+        close(got, A_vec(kin.R, p, local), 1e-13)

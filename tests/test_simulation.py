@@ -15,11 +15,16 @@ import torch
 from torch.func import jacfwd, jacrev
 
 from torchcmtm import (
+    InverseDynamics,
     ModelBuilder,
+    centroidal_derivatives,
+    centroidal_momentum,
     check_finite,
     coordinate_jet,
     inverse_dynamics,
+    joint_torque_regressor,
     torque_jacobian,
+    torque_vjp,
     velocity_from_qdot,
 )
 from torchcmtm.centroidal import center_of_mass
@@ -706,3 +711,49 @@ def test_rollout_analytical_grad_uses_the_analytical_backward():
         assert ("ForwardDynamicsFunctionBackward" in names) == analytical, names
         grads.append(torch.autograd.grad(traj.q[-1].square().sum(), q0)[0])
     close(*grads, 1e-12)
+
+
+def test_a_free_base_far_from_the_origin_loses_no_digits():
+    """Translation invariance: with the base 1 km away the joint-space results equal those at
+    the origin and Pinocchio's (local-frame) aba; the world-frame algorithms work about the
+    first link's origin (with the world origin their inertia terms grew with the distance
+    squared: 4e-8 from aba here, and in float32 at 100 m a tenth of the accelerations)."""
+    model, pm = rb.torch_model("solo12"), rb.cached_pin_model("solo12")
+    q, qd, tau = rb.random_state(model, 40, batch=(3,))
+    w = torch.randn(3, model.nv, generator=torch.Generator().manual_seed(41), dtype=F64)
+    far = q.clone()
+    far[:, :3] += torch.tensor([1000.0, -700.0, 300.0], dtype=F64)
+
+    def results(q):
+        x = q.clone().requires_grad_()
+        layer_grad = torch.autograd.grad((InverseDynamics(model)(x, qd, tau) * w).sum(), x)[0]
+        return (mass_matrix(model, q), forward_dynamics(model, q, qd, tau),
+                *forward_dynamics_derivatives(model, q, qd, tau)[1:],
+                *torque_jacobian(model, q, qd, tau), *torque_vjp(model, q, qd, tau, w),
+                centroidal_momentum(model, q, qd, tau).A,
+                centroidal_derivatives(model, q, qd, tau).dhdot.dq,
+                joint_torque_regressor(model, q, qd, tau), layer_grad)
+
+    for a, b in zip(results(far), results(q)):
+        close(a, b, 1e-11)
+    com = centroidal_momentum(model, far).com - centroidal_momentum(model, q).com
+    close(com, torch.tensor([1000.0, -700.0, 300.0], dtype=F64).expand(3, 3), 1e-12)
+    data = pm.createData()
+    qdd = forward_dynamics(model, far, qd, tau)
+    for k in range(3):
+        close(qdd[k], pin.aba(pm, data, rb.pin_config(model, far[k]), rb.np64(qd[k]),
+                              rb.np64(tau[k])), 1e-12)
+
+
+def test_half_precision_models_and_mismatched_dt_are_named():
+    """torch's Cholesky has no float16/bfloat16 kernel: forward dynamics says so instead of
+    raising NotImplementedError from inside; a dt tensor of another dtype is refused as the
+    other inputs are (a float32 dt of 1e-3 is 1.0000000475e-3)."""
+    model, q0, qd0 = _pendulum_state((2,))
+    for dtype in (torch.float16, torch.bfloat16):
+        half = model.to(dtype)
+        with pytest.raises(TypeError, match=rf"float32 or float64 model .* {dtype}"):
+            forward_dynamics(half, q0.to(dtype), qd0.to(dtype), torch.zeros_like(q0, dtype=dtype))
+    with pytest.raises(TypeError, match="dt has dtype torch.float32, but the model has "
+                                        "torch.float64"):
+        rollout(model, q0, qd0, _zero_torque, torch.tensor(1e-3), n_steps=2)

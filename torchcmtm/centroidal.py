@@ -51,7 +51,7 @@ from torch import Tensor
 from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
 from .dynamics import world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
-from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, centred_positions, kinematics, subtree_sum, world_axes
 from .model import Model
 from .spatial import (
     D_matrix,
@@ -116,14 +116,17 @@ def _roots(model: Model) -> Tensor:
 
 
 class _Parts(NamedTuple):
+    """World-axis quantities about the first link's origin O (``centred_positions``)."""
+
     kin: Kinematics
     a: Tensor        # (*B, nv, 6) world joint axes
     Mh: Tensor       # (*B, L, 6, 6) composite world inertias
     Gh: Tensor       # (*B, L, 6, 6) subtree sums of D^w - M^w [nu .] (derivatives only)
-    hh: Tensor       # (*B, L, 6) subtree momenta about the origin
-    Fh: Tensor       # (*B, L, 6) subtree momentum rates about the origin
+    hh: Tensor       # (*B, L, 6) subtree momenta about O
+    Fh: Tensor       # (*B, L, 6) subtree momentum rates about O
     nu: Tensor       # (*B, L, 6) world twists
     alpha: Tensor    # (*B, L, 6) world accelerations
+    com: Tensor      # (*B, 3) centre of mass relative to O
     centroidal: Centroidal
 
 
@@ -139,9 +142,10 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     _check_total_mass(model)
     kin = kinematics(model, q, qd, qdd, None)
-    Mw = inertia_matrix_from_params(*world_inertias(model, kin))
-    nu = vec(apply_A, kin.R, kin.p, kin.v)
-    alpha = vec(apply_A, kin.R, kin.p, kin.vd)
+    R, p = kin.R, centred_positions(kin.p)            # about the first link's origin
+    Mw = inertia_matrix_from_params(*world_inertias(model, R, p))
+    nu = vec(apply_A, R, p, kin.v)
+    alpha = vec(apply_A, R, p, kin.vd)
     batch = torch.broadcast_shapes(Mw.shape[:-3], nu.shape[:-2])
     Mw = Mw.expand(batch + Mw.shape[-3:])
     h = (Mw @ nu[..., None])[..., 0]
@@ -157,14 +161,14 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     Mtot = Mh.index_select(-3, roots).sum(-3)
     m = Mtot[..., 0, 0]
     c = torch.stack((Mtot[..., 5, 1], Mtot[..., 3, 2], Mtot[..., 4, 0]), dim=-1) / m[..., None]
-    a = world_axes(model, kin.R, kin.p)
+    a = world_axes(model, R, p)
     A_O = (model.per_dof(Mh, -3) @ a[..., None])[..., 0].mT                 # (*B, 6, nv)
     h_O = hh.index_select(-2, roots).sum(-2)
     hdot_O = Fh.index_select(-2, roots).sum(-2)
     hg = _shift(c, h_O[..., None])[..., 0]
     dhg = _shift(c, hdot_O[..., None])[..., 0]
-    cen = Centroidal(m, c, hg, dhg, _shift(c, A_O))
-    return _Parts(kin, a, Mh, Gh, hh, Fh, nu, alpha, cen)
+    cen = Centroidal(m, c + kin.p[..., 0, :], hg, dhg, _shift(c, A_O))
+    return _Parts(kin, a, Mh, Gh, hh, Fh, nu, alpha, c, cen)
 
 
 def centroidal_momentum(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -258,7 +262,7 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     dhd_theta = (-cross_motion_T(a, Fh) + mul(Mh, cross_motion(alpha_p, a)) + mul(Gh, s)
                  + mul(Mh, cross_motion(nu_p, s)))
     dhd_psi = mul(Mh, cross_motion(nu_j + nu_p, a)) + mul(Gh, a)
-    c = cen.com
+    c = P.com
     dc = cen.A[..., :3, :] / cen.mass[..., None, None]
     h_lin, hd_lin = cen.h[..., :3], cen.hdot[..., :3]
     dh_q = _shift(c, dh_theta.mT) + _com_cross(h_lin, dc)

@@ -35,14 +35,16 @@ class Dynamics(NamedTuple):
     kin: Kinematics
 
 
-def world_inertias(model: Model, kin: Kinematics) -> tuple[Tensor, Tensor, Tensor]:
-    """World-frame inertia of every link about the world origin, origin form ``(m, h, Ibar)``.
+def world_inertias(model: Model, R: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Inertia of every link in world axes about the origin of ``p``, origin form ``(m, h,
+    Ibar)``, from the link poses R (*B, L, 3, 3), p (*B, L, 3) (positions from any fixed
+    origin: :func:`~torchcmtm.kinematics.centred_positions`).
 
     ``A_k^{-T} M_k A_k^{-1}`` (eq. 11 transformed); shapes (*B, L), (*B, L, 3), (*B, L, 3, 3).
     :func:`~torchcmtm.spatial.inertia_matrix_from_params` gives the 6x6 matrices.
     """
-    m, h, Ibar = inertia_transform(kin.R, kin.p, *model.inertia_params())
-    return m.expand(kin.R.shape[:-2]), h, Ibar
+    m, h, Ibar = inertia_transform(R, p, *model.inertia_params())
+    return m.expand(R.shape[:-2]), h, Ibar
 
 
 def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None) -> Tensor | None:

@@ -181,10 +181,25 @@ def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> 
     return from_levels(model, out, dim)
 
 
+def centred_positions(p: Tensor) -> Tensor:
+    """World link positions (*B, L, 3) relative to the first link's origin.
+
+    The world-frame algorithms (world twists and axes, inertias about the origin and their
+    subtree sums) are covariant under a translation of the origin, and what they return
+    (joint-space quantities, local-frame Jacobians, quantities about the centre of mass)
+    does not depend on it.  About a point of the robot their terms keep the robot's size;
+    about a distant world origin the inertias' ``m p p^T`` terms, and the rounding they carry,
+    grow with the square of the distance (a free base 100 m away lost four to five digits of
+    float32 forward dynamics).
+    """
+    return p - p[..., :1, :]
+
+
 def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
-    world origin: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block.
-    R (*B, L, 3, 3), p (*B, L, 3): the world link poses."""
+    origin of ``p``: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block.
+    R (*B, L, 3, 3), p (*B, L, 3): the world link poses (positions from any fixed origin,
+    :func:`centred_positions`)."""
     return A_vec(model.per_dof(R, -3), model.per_dof(p, -2), model.K_dof)
 
 
@@ -253,9 +268,11 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
 
 
 class WorldMotion(NamedTuple):
-    """Link motion in the world frame (twists about the world origin), model order.
+    """Link motion in world axes, about the first link's origin, model order.
 
-    R (*B, L, 3, 3), p (*B, L, 3): world poses; a (*B, nv, 6): world axes ``A_k K_r``;
+    R (*B, L, 3, 3): world orientations; p (*B, L, 3): positions relative to the first
+    link's origin (:func:`centred_positions`), about which all twists are taken;
+    a (*B, nv, 6): world axes ``A_k K_r``;
     nu, alpha (*B, L, 6): ``A_j v_j``, ``A_j vd_j``; sigma, varsigma (*B, L, 6): the world
     joint twist ``A_j K_j psi_j`` and its rate ``A_j K_j psidot_j``.
     """
@@ -287,7 +304,10 @@ def world_motion(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Ten
 def world_motion_at(model: Model, R: Tensor, p: Tensor, qd: Tensor, qdd: Tensor,
                     base_acc: Tensor | None) -> WorldMotion:
     """:func:`world_motion` from the world poses ``R (*B, L, 3, 3)``, ``p (*B, L, 3)`` of
-    :func:`link_poses` (unchecked): the part after the pose chain."""
+    :func:`link_poses` (unchecked): the part after the pose chain, about the first link's
+    origin (:func:`centred_positions`; ``base_acc`` has no angular part, so it is the same
+    twist about any point)."""
+    p = centred_positions(p)
     batch = torch.broadcast_shapes(R.shape[:-3], p.shape[:-2], qd.shape[:-1], qdd.shape[:-1],
                                    *(() if base_acc is None else (base_acc.shape[:-1],)))
     R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
@@ -396,4 +416,4 @@ def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) ->
 
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
            "joint_transforms", "joint_poses", "link_poses", "world_motion", "world_motion_at",
-           "subtree_sum", "ancestor_sum", "world_axes"]
+           "subtree_sum", "ancestor_sum", "world_axes", "centred_positions"]

@@ -463,7 +463,7 @@ class InverseDynamics(nn.Module):
     Args:
         model: a :class:`~torchcmtm.Model`, or a :class:`ModelModule` to share its tensors
             (e.g. learnable inertias) with other layers.
-        gravity: (3,) world gravity, kept as the buffer ``gravity``; None for none.
+        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity``; None for none.
         coords, analytical_grad, return_wrenches: as :func:`inverse_dynamics_ad`.
 
     ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
@@ -492,6 +492,10 @@ class InverseDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None):
+        """Torques ``tau (*B, nv)`` (and ``f_joint (*B, L, 6)`` with ``return_wrenches``) of
+        q (*B, nq) and qd, qdd (*B, nv): psi, psidot, or with ``coords="q"`` the rates
+        qdot, qddot; f_ext (*B, L, 6) local link wrenches or None
+        (:func:`inverse_dynamics_ad`)."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
         return inverse_dynamics_ad(model, q, qd, qdd, self.gravity, f_ext, self.coords,
                                    self.return_wrenches, self.analytical_grad)
@@ -518,6 +522,8 @@ class ForwardKinematics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None
                 ) -> Kinematics | FrameMotion:
+        """Kinematics of q (*B, nq), qd, qdd (*B, nv) (psi, psidot; zeros if None): of all
+        links, or of the layer's frames."""
         model = _model_for(self.robot, None, q=q, qd=qd, qdd=qdd)
         kin = forward_kinematics(model, q, qd, qdd)
         return kin if self.frames is None else frame_motion(model, kin, self.frames)
@@ -550,6 +556,8 @@ class TorqueJacobian(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None) -> Jacobian:
+        """The torque Jacobian (*B, n_rows, nv) blocks of q (*B, nq), qd, qdd (*B, nv) in
+        the layer's coordinates (see the class doc); f_ext (*B, L, 6) or None."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
         if self.coords == "tangent":
             return torque_jacobian(model, q, qd, qdd, "tangent", self.rows, self.gravity, f_ext)

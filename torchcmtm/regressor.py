@@ -30,7 +30,7 @@ from torch import Tensor
 
 from ._checks import as_state, check_floating, check_model, check_values
 from .dynamics import GRAVITY
-from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
+from .kinematics import Kinematics, base_acceleration, centred_positions, kinematics, world_axes
 from .model import Model
 from .spatial import apply_A_invT, apply_A_T, skew
 
@@ -116,13 +116,18 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def _world_link_regressors(model: Model, kin: Kinematics) -> Tensor:
-    """``A_k^{-T} Phi(v_k, vd_k)`` of every link, (*B, L, 6, 10), world frame."""
+    """``A_k^{-T} Phi(v_k, vd_k)`` of every link, (*B, L, 6, 10), world axes, about the
+    origin of ``kin.p``."""
     return apply_A_invT(kin.R, kin.p, _link_regressor(kin.v, kin.vd))
 
 
 def _kinematics(model: Model, q, qd, qdd, gravity) -> Kinematics:
+    """The state's kinematics with the positions relative to the first link's origin
+    (:func:`~torchcmtm.kinematics.centred_positions`): the regressors are the same about any
+    origin, and about a distant one they would lose digits."""
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    return kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
+    return kin._replace(p=centred_positions(kin.p))
 
 
 def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,

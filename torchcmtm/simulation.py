@@ -53,7 +53,7 @@ from .jacobians import (
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, centred_positions, kinematics, subtree_sum, world_axes
 from .layers import (
     PARAMS,
     ModelModule,
@@ -72,13 +72,15 @@ from .spatial import inertia_apply, so3_exp, so3_log, so3_right_jacobian
 
 
 def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
-    """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc)."""
-    m, h, Ibar = world_inertias(model, kin)
+    """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc),
+    about the first link's origin (:func:`~torchcmtm.kinematics.centred_positions`)."""
+    p = centred_positions(kin.p)
+    m, h, Ibar = world_inertias(model, kin.R, p)
     packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
     packed = model.per_dof(packed, -2)
     mh, hh = packed[..., 0], packed[..., 1:4]
     Ih = packed[..., 4:].unflatten(-1, (3, 3))
-    a = world_axes(model, kin.R, kin.p)
+    a = world_axes(model, kin.R, p)
     F = inertia_apply(mh, hh, Ih, a)                                 # M^^w_{link(r)} a_r
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c
     zero = torch.zeros((), dtype=P.dtype, device=P.device)
@@ -116,6 +118,10 @@ def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
 def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
                  f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
+    if model.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"forward dynamics needs a float32 or float64 model (torch's Cholesky "
+                        f"factorisation has no {model.dtype} kernel), got {model.dtype}: "
+                        "convert it with model.to(torch.float32)")
     q, qd, _, batch = as_state(model, q, qd)
     tau = _as_tau(model, tau, batch)
     # against the torques' batch too (the inverse dynamics sees the state's alone)
@@ -352,7 +358,7 @@ class ForwardDynamics(nn.Module):
     Args:
         model: a :class:`~torchcmtm.Model`, or a :class:`~torchcmtm.layers.ModelModule` to
             share (e.g. learnable) tensors with other layers.
-        gravity: (3,) world gravity, kept as the buffer ``gravity``; None for none.
+        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity``; None for none.
         coords, analytical_grad: as :func:`forward_dynamics_ad`.
 
     Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``/
@@ -372,6 +378,9 @@ class ForwardDynamics(nn.Module):
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
                 f_ext: Tensor | None = None) -> Tensor:
+        """Accelerations (*B, nv), psidot (or qddot with ``coords="q"``), of q (*B, nq), qd
+        (*B, nv) (psi, or qdot; zeros if None) under torques tau (*B, nv) and f_ext
+        (*B, L, 6) or None (:func:`forward_dynamics_ad`)."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, tau=tau, f_ext=f_ext)
         return forward_dynamics_ad(model, q, qd, tau, self.gravity, f_ext, self.coords,
                                    self.analytical_grad)
@@ -414,14 +423,17 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
 
 def _check_dt(model: Model, dt):
     """``dt`` of :func:`rollout`: a positive finite real number (as a float), or a 0-d
-    floating-point tensor on the model's device or the CPU (values read under check_finite
-    only)."""
+    floating-point tensor of the model's dtype, on its device or the CPU (values read under
+    check_finite only)."""
     if isinstance(dt, Tensor):
         if dt.ndim != 0 or not dt.is_floating_point():
             raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
                             f"a tensor of shape {tuple(dt.shape)} and dtype {dt.dtype}")
         if dt.device != model.device and dt.device.type != "cpu":
             raise TypeError(f"dt is on {dt.device}, but the model is on {model.device}")
+        if dt.dtype != model.dtype:
+            raise TypeError(f"dt has dtype {dt.dtype}, but the model has {model.dtype} (give a "
+                            "Python number or a tensor of the model's dtype)")
         if _CHECK_FINITE[0] and not bool(torch.isfinite(dt) & (dt > 0)):
             raise ValueError(f"dt must be positive and finite, got {float(dt)} (check_finite "
                              "is enabled)")
@@ -481,9 +493,9 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         q0: (*B, nq), qd0: (*B, nv) initial state (qd in v layout).
         tau: (*B, T, nv) torques of each step (T steps), or a callable
             ``tau(k, q_k, qd_k) -> (*B, nv)`` (a controller), which needs ``n_steps``.
-        dt: time step, a positive finite number, or a 0-d floating-point tensor (e.g. one
-            that requires grad; its value is checked only inside ``check_finite()``: reading
-            it would synchronise).
+        dt: time step, a positive finite number, or a 0-d tensor of the model's dtype (e.g.
+            one that requires grad; its value is checked only inside ``check_finite()``:
+            reading it would synchronise).
         n_steps: number of steps (an int >= 0); must equal T if given with a tensor ``tau``.
         gravity, f_ext: as :func:`forward_dynamics` (f_ext constant).
 
