@@ -1,10 +1,12 @@
 """Centre of mass, centroidal momentum, its rate, and their analytical Jacobians.
 
 World-frame quantities of every link k (``A_k`` its world pose, ``v_k``, ``vd_k`` its local
-twist and acceleration, no gravity):
+twist and acceleration, no gravity), about a fixed point O, the first link's origin
+(:func:`~torchcmtm.kinematics.centred_positions`: the results do not depend on O, and about
+a distant world origin they would lose digits):
 
     M^w_k = A_k^{-T} M_k A_k^{-1},   nu_k = A_k v_k,   alpha_k = A_k vd_k,
-    h_k = M^w_k nu_k  (momentum about the world origin),
+    h_k = M^w_k nu_k  (momentum about O),
     F_k = A_k^{-T} f_k = M^w_k alpha_k - [nu_k .]^T h_k   (its rate, eq. 13 mapped to world).
 
 Summed over the tree, ``h_O = sum_k h_k`` and ``hdot_O = sum_k F_k``; moved to the centre of
