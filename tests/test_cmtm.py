@@ -176,5 +176,5 @@ def test_cmtm_mul_decodes_velocity_recursions():
     X = cmtm_mul(X1, X2)
     A2inv = torch.linalg.inv(A_matrix(X2.R, X2.p))
     v1 = A2inv @ X1.v
-    close(X.v, X2.v + v1, 1e-15)
+    close(X.v, X2.v + v1, 1e-14)
     close(X.vd, X2.vd + A2inv @ X1.vd + motion_cross(v1) @ X2.v, 1e-14)

@@ -7,6 +7,9 @@ inductor's code generation, which keeps these tests fast.
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import pytest
 import torch
 from robots import random_state, rel_err, tree
@@ -109,6 +112,12 @@ def test_compiled_cross_products_equal_the_operators(name):
     assert rel_err(compiled(a, b), want) < 1e-15
 
 
+# inductor compiles C++ with $CXX or g++ (README: a C++ compiler is a test prerequisite)
+needs_cxx = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None,
+                               reason="inductor's CPU code needs a C++ compiler (g++ or $CXX)")
+
+
+@needs_cxx
 @pytest.mark.parametrize("options", [None, tc.compile_options("cpu")], ids=["default", "cpu"])
 def test_inductor_code_equals_eager(problem, options):
     """Inductor's generated C++ (its default options, and ``compile_options("cpu")``) gives
@@ -121,6 +130,7 @@ def test_inductor_code_equals_eager(problem, options):
         assert rel_err(got, want) < 1e-13
 
 
+@needs_cxx
 def test_inductor_cpp_wrapper_equals_eager():
     """With inductor's C++ wrapper, which README recommends for single states, the compiled
     torque Jacobian of one state equals eager (one tree: this compiles slowly)."""

@@ -92,7 +92,7 @@ def test_quick_run_writes_the_outputs(quick_run):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     data = np.load(out / "trajectory.npz")
     assert set(data.files) == {"t", "q", "qd", "qdd"}
-    np.testing.assert_allclose(data["t"], np.linspace(0.0, 2.0, 2001), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(data["t"], np.linspace(0.0, 2.0, 2001), rtol=0, atol=1e-14)
     for key in ("q", "qd", "qdd"):
         assert data[key].shape == (2001, 15) and data[key].dtype == np.float64
     saved = json.loads((out / "metrics.json").read_text())

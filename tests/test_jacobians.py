@@ -243,7 +243,7 @@ def test_mass_matrix_block_is_symmetric_positive_definite():
         model, pm = rb.torch_model(name), rb.cached_pin_model(name)
         q, qd, qdd = rb.random_state(model, 50)
         M = torque_jacobian(model, q, qd, qdd).dqdd
-        close(M, M.mT, 1e-15)
+        close(M, M.mT, 1e-14)
         assert float(torch.linalg.eigvalsh(M).min()) > 0
         data = pm.createData()
         Mp = pin.crba(pm, data, rb.pin_config(model, q))

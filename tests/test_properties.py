@@ -152,5 +152,5 @@ def test_joint_wrench_jacobian_rows_match_full(coords):
     q, qd, qdd = random_state(model, 5)
     full = tc.joint_wrench_jacobian(model, q, qd, qdd, coords=coords)
     part = tc.joint_wrench_jacobian(model, q, qd, qdd, coords=coords, links=[3, 1])
-    for a, b in zip(full, part):
-        assert torch.equal(a[[3, 1]], b)
+    for a, b in zip(full, part):            # different batched products: 1e-15, not bitwise
+        assert torch.allclose(a[[3, 1]], b, rtol=0, atol=1e-15 * float(a.abs().max()))

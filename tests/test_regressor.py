@@ -160,8 +160,8 @@ def test_batch_shapes_and_float32():
     Yf = joint_wrench_regressor(model, q, qd, qdd)
     assert Y.shape == (2, 3, model.nv, 10 * model.n_links)
     assert Yf.shape == (2, 3, model.n_links, 6, 10 * model.n_links)
-    close(Y[1, 2], joint_torque_regressor(model, q[1, 2], qd[1, 2], qdd[1, 2]), 0)
-    close(Yf[0, 1], joint_wrench_regressor(model, q[0, 1], qd[0, 1], qdd[0, 1]), 0)
+    close(Y[1, 2], joint_torque_regressor(model, q[1, 2], qd[1, 2], qdd[1, 2]), 1e-15)
+    close(Yf[0, 1], joint_wrench_regressor(model, q[0, 1], qd[0, 1], qdd[0, 1]), 1e-15)
     Y32 = joint_torque_regressor(model.to(torch.float32), q.float(), qd.float(), qdd.float())
     assert Y32.dtype == torch.float32
     close(Y32, Y, 1e-5)

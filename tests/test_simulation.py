@@ -129,10 +129,13 @@ def test_derivatives_match_compute_aba_derivatives(name, with_fext):
     else:
         pin.computeABADerivatives(*args)
     d = forward_dynamics_derivatives(model, q, qd, tau, f_ext=f)
-    close(d.qdd, data.ddq, 1e-12)
-    close(d.dq, data.ddq_dq, 1e-12)
-    close(d.dqd, data.ddq_dv, 1e-12)
-    close(d.dtau, sym(data.Minv), 1e-13)
+    # both sides round with the conditioning of M (6e3 to 8e4 on these robots): measured
+    # errors are at most 0.6 cond(M) eps over 20 seeds, allowed 10 cond(M) eps
+    tol = max(1e-13, 10 * float(torch.linalg.cond(mass_matrix(model, q))) * 2.2e-16)
+    close(d.qdd, data.ddq, tol)
+    close(d.dq, data.ddq_dq, tol)
+    close(d.dqd, data.ddq_dv, tol)
+    close(d.dtau, sym(data.Minv), tol)
 
 
 # --------------------------------------------------------------------------- vs autograd
@@ -228,14 +231,16 @@ def test_batch_shapes_and_broadcasting():
     assert d.dq.shape == d.dqd.shape == d.dtau.shape == (3, model.nv, model.nv)
     for i in range(2):
         for j in range(3):
-            close(out[i, j], forward_dynamics(model, q[i, j], qd[i, j], tau[i, j]), 1e-15)
+            # batched and single-state Cholesky factorisations round differently with the
+            # threads (up to 2.6e-14 at 2-4 threads)
+            close(out[i, j], forward_dynamics(model, q[i, j], qd[i, j], tau[i, j]), 1e-13)
             if i == 0:
                 close(d.dq[j], forward_dynamics_derivatives(model, q[0, j], qd[0, j],
-                                                            tau[0, j]).dq, 1e-15)
+                                                            tau[0, j]).dq, 1e-13)
     # one state, many torques: tau broadcasts against q
     many = forward_dynamics(model, q[0, 0], qd[0, 0], tau)
     assert many.shape == (2, 3, model.nv)
-    close(many[1, 2], forward_dynamics(model, q[0, 0], qd[0, 0], tau[1, 2]), 1e-15)
+    close(many[1, 2], forward_dynamics(model, q[0, 0], qd[0, 0], tau[1, 2]), 1e-13)
     assert mass_matrix(model, q).shape == (2, 3, model.nv, model.nv)
 
 

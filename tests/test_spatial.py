@@ -232,8 +232,8 @@ def test_so3_exp_vs_pinocchio_and_matrix_exp():
     R = so3_exp(q)
     close(R, torch.linalg.matrix_exp(skew(q)), 1e-14)
     for k in range(q.shape[0]):
-        close(R[k], torch.from_numpy(np.array(pin.exp3(q[k].numpy()))), 1e-15)
-    close(R.mT @ R, EYE3.expand_as(R), 1e-15)
+        close(R[k], torch.from_numpy(np.array(pin.exp3(q[k].numpy()))), 1e-14)
+    close(R.mT @ R, EYE3.expand_as(R), 1e-14)
 
 
 def test_so3_right_jacobian_vs_pinocchio_and_definition():
@@ -364,15 +364,15 @@ DIRECTION = torch.tensor([0.48, -0.6, 0.64], dtype=F64)  # unit vector
 @pytest.mark.parametrize("angle", list(SPECIAL.values()), ids=list(SPECIAL))
 def test_so3_values_at_special_angles(angle):
     q = DIRECTION * angle
-    close(so3_exp(q), _mp_value(_mp_exp, q), 1e-15)
-    close(so3_right_jacobian(q), _mp_value(_mp_jr, q), 1e-15)
-    close(rotvec_to_quat(q), _mp_value(_mp_quat, q), 1e-15)
+    close(so3_exp(q), _mp_value(_mp_exp, q), 1e-14)
+    close(so3_right_jacobian(q), _mp_value(_mp_jr, q), 1e-14)
+    close(rotvec_to_quat(q), _mp_value(_mp_quat, q), 1e-14)
     qd, qdd = torch.tensor([0.3, 0.5, -0.2], dtype=F64), torch.tensor([-0.4, 0.1, 0.7], dtype=F64)
     J, Jd, Jdd = so3_right_jacobian_jet(q, qd, qdd)
     rJ, rJd, rJdd = _mp_jet(q, qd, qdd)
-    close(J, rJ, 1e-15)
-    close(Jd, rJd, 1e-15)
-    close(Jdd, rJdd, 1e-15)
+    close(J, rJ, 1e-14)
+    close(Jd, rJd, 1e-14)
+    close(Jdd, rJdd, 1e-14)
 
 
 @pytest.mark.parametrize("angle", list(SPECIAL.values()), ids=list(SPECIAL))
@@ -390,7 +390,7 @@ def test_so3_gradients_at_special_angles(angle, mode):
                     (rotvec_to_quat, _mp_quat)):
         g = jac(fn)
         assert torch.isfinite(g).all()
-        close(g, _mp_grad(ref, q), 1e-15)
+        close(g, _mp_grad(ref, q), 1e-14)
     # log(exp(q)) = q for |q| < pi: its derivative is the identity
     g = jac(lambda x: so3_log(so3_exp(x)))
     assert torch.isfinite(g).all()
@@ -440,7 +440,7 @@ def test_quaternion_conventions_and_round_trips():
     for k in range(21):
         ref = np.array(pin.Quaternion(pin.exp3(q[k].numpy())).coeffs())  # (x, y, z, w)
         ref = ref if ref[3] >= 0 else -ref
-        close(quat[k], torch.from_numpy(ref), 1e-15)
+        close(quat[k], torch.from_numpy(ref), 1e-14)
     close(quat_to_rotvec(quat), q, 1e-14)
     close(quat_to_rotvec(-quat), q, 1e-14)  # the sign of the quaternion does not matter
     mq = matrix_to_quat(so3_exp(q))

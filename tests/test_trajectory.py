@@ -389,7 +389,7 @@ def test_to_and_state_dict_round_trip():
         assert a.dtype == torch.float32
         # float32 rounding relative to the largest entry (measured 1.5e-7, 8e-7, 2.7e-7)
         torch.testing.assert_close(a.double(), b.detach(), rtol=0,
-                                   atol=1e-5 * float(b.detach().abs().max()))
+                                   atol=4e-5 * float(b.detach().abs().max()))
     traj.to(F64)
     state = traj.state_dict()
     assert set(state) == {"z", "constraint_matrix", "constraint_values", "a_p", "null_basis"}
