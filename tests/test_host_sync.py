@@ -96,6 +96,7 @@ def _cases(m):
                                                              rows=[m.joint_names[0], 2]),
         "joint_wrench_jacobian": lambda: tc.joint_wrench_jacobian(m, q, qd, qdd),
         "link_motion_jacobian": lambda: tc.link_motion_jacobian(m, q, qd, qdd, links=[1, 4]),
+        "frame_motion_jacobian": lambda: tc.frame_motion_jacobian(m, frames, q, qd, qdd),
         "link_force_jacobian": lambda: tc.link_force_jacobian(m, q, qd, qdd),
         "torque_vjp": lambda: tc.torque_vjp(m, q, qd, qdd, tau),
         "coordinate_jet": lambda: tc.coordinate_jet(m, q, qd, qdd),

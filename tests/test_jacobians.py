@@ -24,6 +24,8 @@ from torchcmtm import (
     JointType,
     composite_blocks,
     forward_kinematics,
+    frame_motion,
+    frame_motion_jacobian,
     inverse_dynamics,
     joint_wrench_jacobian,
     link_force_jacobian,
@@ -577,3 +579,59 @@ def test_torque_jacobian_is_differentiable_in_loads_and_parameters(which):
     eps = 1e-6
     fd = (total(x0[which] + eps * d) - total(x0[which] - eps * d)) / (2 * eps)
     assert abs(float((grad * d).sum() - fd)) <= 1e-7 * max(1.0, abs(float(fd)))
+
+
+# --- frames -------------------------------------------------------------------------------
+
+
+def frames_function(model, names, q0):
+    """``fn(q, qd, qdd)``: [pose error w.r.t. q0 (local); v; vd] of the frames (F, 18)."""
+    f0 = frame_motion(model, forward_kinematics(model, q0), names)
+
+    def fn(q, qd, qdd):
+        fm = frame_motion(model, forward_kinematics(model, q, qd, qdd), names)
+        dp = (f0.R.mT @ (fm.p - f0.p)[..., None])[..., 0]
+        return torch.cat((dp, so3_log(f0.R.mT @ fm.R), fm.v, fm.vd), dim=-1)
+    return fn
+
+
+@pytest.mark.parametrize("name", ["frame_tree", "solo12"])
+def test_frame_motion_jacobian_equals_jacfwd_in_both_coordinates(name):
+    """Frames on links (merged links, offset frames) against jacfwd of frame_motion under
+    group perturbations, and in q coordinates against jacfwd of the user's coordinates."""
+    if name == "solo12":
+        model, names = rb.torch_model("solo12"), ["FL_FOOT", "HR_ANKLE", "base_link"]
+    else:
+        model, names = rb.tree("floating_branched", seed=1)[2], ["frame0", "frame1", "l4"]
+    q, qdot, qddot = rb.random_state(model, 70)
+    qd, qdd = body_rates(model, q, qdot, qddot)
+    fn = frames_function(model, names, q)
+    for got, want in zip(frame_motion_jacobian(model, names, q, qd, qdd),
+                         tangent_reference(model, fn, q, qd, qdd)):
+        assert got.shape == (3, 18, model.nv)
+        close(got, want, 1e-12)
+    for got, want in zip(frame_motion_jacobian(model, names, q, qd, qdd, coords="q"),
+                         q_reference(model, fn, q, qdot, qddot)):
+        close(got, want, 1e-12)
+
+
+def test_frame_jacobian_matches_pinocchio_and_frames_on_the_world_are_zero():
+    """The pose block is Pinocchio's LOCAL frame Jacobian; a frame on the world does not
+    move; batches keep their shape."""
+    model, pm = rb.torch_model("panda"), rb.cached_pin_model("panda")
+    names = ["panda_hand", "panda_link0", "panda_link8"]
+    q, qd, qdd = rb.random_state(model, 71, batch=(2,))
+    J = frame_motion_jacobian(model, names, q, qd, qdd, gravity=GRAVITY)
+    assert J.dq.shape == (2, 3, 18, model.nv)
+    data = pm.createData()
+    for b in range(2):
+        pin.computeJointJacobians(pm, data, rb.pin_config(model, q[b]))
+        pin.updateFramePlacements(pm, data)
+        for i, n in enumerate(names):
+            close(J.dq[b, i, :6], pin.getFrameJacobian(pm, data, pm.getFrameId(n), pin.LOCAL),
+                  1e-14)
+    assert all(torch.equal(x[:, 1], torch.zeros_like(x[:, 1])) for x in J)
+    world = frame_motion_jacobian(model, "panda_link0", q)
+    assert world.dq.shape == (2, 1, 18, model.nv) and not world.dq.any()
+    with pytest.raises(KeyError, match="unknown frame names"):
+        frame_motion_jacobian(model, ["nope"], q)

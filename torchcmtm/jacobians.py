@@ -60,6 +60,7 @@ from .kinematics import (
     WorldMotion,
     ancestor_sum,
     check_kinematics,
+    frame_names,
     subtree_sum,
     world_motion,
 )
@@ -69,6 +70,7 @@ from .spatial import (
     _SKEW,
     A_inv_vec,
     A_invT_vec,
+    A_matrix,
     A_vec,
     _constant,
     apply_A_T,
@@ -669,6 +671,50 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 
 
+def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
+                          qd: Tensor | None = None, qdd: Tensor | None = None,
+                          coords: str = "tangent", gravity=None) -> Jacobian:
+    """Jacobian of named frames' ``dx_f = [d alpha_f; dv_f; dvd_f]`` (the frames of
+    :func:`~torchcmtm.frame_motion`: merged links, tool points).
+
+    A frame rigidly attached to link l at ``A_f = A(p_f, R_f)`` has ``X_f = X_l X(A_f, 0,
+    0)``: its twist and acceleration are ``A_f^{-1}`` of the link's (eqs. 46, 48 with no
+    joint motion) and so is its pose tangent (``A_f^{-1} [d alpha_l .] A_f = [(A_f^{-1}
+    d alpha_l) .]``, eq. 10), so each 6-row block of the frame's Jacobian is ``A_f^{-1}``
+    times that of :func:`link_motion_jacobian`.  The pose block is Pinocchio's
+    ``computeFrameJacobian(..., LOCAL)``.  Frames on the world (a fixed root's merged links)
+    do not move: zero.
+
+    Args:
+        frames: a frame name or a sequence of them.
+        q, qd, qdd, coords, gravity: as :func:`link_motion_jacobian`.
+
+    Returns:
+        :class:`Jacobian`, each field ``(*B, n_frames, 18, nv)``.
+    """
+    _check_coords(coords)
+    fr = [model.frames[f] for f in frame_names(model, frames)]
+    links = sorted({f.link for f in fr if f.link >= 0})
+    if not links:                                    # all on the world: only the shape
+        q, _, _, batch = as_state(model, q, qd, qdd)
+        zero = q.new_zeros(batch + (len(fr), 18, model.nv))
+        return Jacobian(zero, zero, zero)
+    J = link_motion_jacobian(model, q, qd, qdd, coords, links, gravity)
+    Rf = torch.stack([f.R for f in fr]).to(model.dtype)         # on the model's device
+    pf = torch.stack([f.p for f in fr]).to(model.dtype)
+    A_inv = A_matrix(Rf.mT, -rot(Rf.mT, pf))                           # (F, 6, 6)
+    A_inv = A_inv * constant_tensor([float(f.link >= 0) for f in fr], model.dtype,
+                                    model.device)[:, None, None]
+    rows = constant_tensor([links.index(f.link) if f.link >= 0 else 0 for f in fr],
+                           torch.long, model.device)
+
+    def to_frames(x: Tensor) -> Tensor:
+        blocks = x.index_select(-3, rows).unflatten(-2, (3, 6))       # (*B, F, 3, 6, nv)
+        return (A_inv[:, None] @ blocks).flatten(-3, -2)
+
+    return Jacobian(*(to_frames(x) for x in J))
+
+
 def _to_local_wrench(wm: WorldMotion, sel: Tensor, W: Tensor) -> Tensor:
     """World wrench columns (*B, n, 6, m) to the frames of links ``sel``: ``A_j^T W``."""
     return apply_A_T(wm.R[..., sel, :, :], wm.p[..., sel, :], W)
@@ -958,6 +1004,7 @@ __all__ = [
     "Jacobian",
     "CoordinateJet",
     "link_motion_jacobian",
+    "frame_motion_jacobian",
     "link_force_jacobian",
     "joint_wrench_jacobian",
     "torque_jacobian",
