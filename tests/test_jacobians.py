@@ -635,3 +635,5 @@ def test_frame_jacobian_matches_pinocchio_and_frames_on_the_world_are_zero():
     assert world.dq.shape == (2, 1, 18, model.nv) and not world.dq.any()
     with pytest.raises(KeyError, match="unknown frame names"):
         frame_motion_jacobian(model, ["nope"], q)
+    with pytest.raises(TypeError, match="gravity"):          # checked for world frames too
+        frame_motion_jacobian(model, "panda_link0", q, gravity="bad")

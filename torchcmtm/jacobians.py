@@ -694,11 +694,7 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     """
     _check_coords(coords)
     fr = [model.frames[f] for f in frame_names(model, frames)]
-    links = sorted({f.link for f in fr if f.link >= 0})
-    if not links:                                    # all on the world: only the shape
-        q, _, _, batch = as_state(model, q, qd, qdd)
-        zero = q.new_zeros(batch + (len(fr), 18, model.nv))
-        return Jacobian(zero, zero, zero)
+    links = sorted({f.link for f in fr if f.link >= 0}) or [0]     # [0]: all on the world
     J = link_motion_jacobian(model, q, qd, qdd, coords, links, gravity)
     Rf = torch.stack([f.R for f in fr]).to(model.dtype)         # on the model's device
     pf = torch.stack([f.p for f in fr]).to(model.dtype)
