@@ -60,7 +60,7 @@ from .kinematics import (
     WorldMotion,
     ancestor_sum,
     check_kinematics,
-    frame_names,
+    frame_placements,
     subtree_sum,
     world_motion,
 )
@@ -70,9 +70,9 @@ from .spatial import (
     _SKEW,
     A_inv_vec,
     A_invT_vec,
-    A_matrix,
     A_vec,
     _constant,
+    apply_A_inv,
     apply_A_T,
     cross,
     cross_motion_T,
@@ -693,20 +693,18 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
         :class:`Jacobian`, each field ``(*B, n_frames, 18, nv)``.
     """
     _check_coords(coords)
-    fr = [model.frames[f] for f in frame_names(model, frames)]
-    links = sorted({f.link for f in fr if f.link >= 0}) or [0]     # [0]: all on the world
+    Rf, pf, frame_links = frame_placements(model, frames)
+    links = sorted({k for k in frame_links if k >= 0}) or [0]       # [0]: all on the world
     J = link_motion_jacobian(model, q, qd, qdd, coords, links, gravity)
-    Rf = torch.stack([f.R for f in fr]).to(model.dtype)         # on the model's device
-    pf = torch.stack([f.p for f in fr]).to(model.dtype)
-    A_inv = A_matrix(Rf.mT, -rot(Rf.mT, pf))                           # (F, 6, 6)
-    A_inv = A_inv * constant_tensor([float(f.link >= 0) for f in fr], model.dtype,
-                                    model.device)[:, None, None]
-    rows = constant_tensor([links.index(f.link) if f.link >= 0 else 0 for f in fr],
+    rows = constant_tensor([links.index(k) if k >= 0 else 0 for k in frame_links],
                            torch.long, model.device)
+    on_world = constant_tensor([k < 0 for k in frame_links], torch.bool, model.device)
+    zero = torch.zeros((), dtype=model.dtype, device=model.device)
 
     def to_frames(x: Tensor) -> Tensor:
         blocks = x.index_select(-3, rows).unflatten(-2, (3, 6))       # (*B, F, 3, 6, nv)
-        return (A_inv[:, None] @ blocks).flatten(-3, -2)
+        y = apply_A_inv(Rf[:, None], pf[:, None], blocks)
+        return torch.where(on_world[:, None, None, None], zero, y).flatten(-3, -2)
 
     return Jacobian(*(to_frames(x) for x in J))
 

@@ -371,6 +371,16 @@ def check_kinematics(model: Model, kin) -> None:
                          f"{kin.R.shape[-3]} links, {kin.R.dtype} on {kin.R.device}")
 
 
+def frame_placements(model: Model, frames: Sequence[str] | str
+                     ) -> tuple[Tensor, Tensor, list[int]]:
+    """The named frames' placements in their links, ``R_f (F, 3, 3)`` and ``p_f (F, 3)`` in
+    the model's dtype (and device), and their links (-1: the world); the names checked by
+    :func:`frame_names`."""
+    fr = [model.frames[f] for f in frame_names(model, frames)]
+    return (torch.stack([f.R for f in fr]).to(model.dtype),
+            torch.stack([f.p for f in fr]).to(model.dtype), [f.link for f in fr])
+
+
 def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> FrameMotion:
     """Pose, local velocity and acceleration of named frames from link kinematics.
 
@@ -382,13 +392,11 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
     ``[-g; 0]``, the frames on links include it too but the frames on the world do not.
     """
     check_kinematics(model, kin)
-    fr = [model.frames[f] for f in frame_names(model, frames)]
+    Rf, pf, frame_links = frame_placements(model, frames)
     dt, dev = kin.R.dtype, kin.R.device
-    Rf = torch.stack([f.R for f in fr]).to(dt)
-    pf = torch.stack([f.p for f in fr]).to(dt)
     batch = kin.R.shape[:-3]
-    links = constant_tensor([max(f.link, 0) for f in fr], torch.long, dev)
-    on_world = constant_tensor([f.link < 0 for f in fr], torch.bool, dev)
+    links = constant_tensor([max(k, 0) for k in frame_links], torch.long, dev)
+    on_world = constant_tensor([k < 0 for k in frame_links], torch.bool, dev)
     eye = torch.eye(3, dtype=dt, device=dev)
     Rl = torch.where(on_world[:, None, None], eye, kin.R.index_select(-3, links))
     pl = torch.where(on_world[:, None], 0.0, kin.p.index_select(-2, links))
@@ -415,5 +423,5 @@ def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) ->
 
 
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
-           "joint_transforms", "joint_poses", "link_poses", "world_motion", "world_motion_at",
-           "subtree_sum", "ancestor_sum", "world_axes", "centred_positions"]
+           "joint_transforms", "joint_poses", "link_poses", "frame_placements", "world_motion",
+           "world_motion_at", "subtree_sum", "ancestor_sum", "world_axes", "centred_positions"]
