@@ -9,9 +9,10 @@ Steps:
 3. "measured" torques ``tau = Y(q, qd, qdd) pi + e``: the regressor of
    :func:`torchcmtm.regressor.joint_torque_regressor` times the URDF's parameters, plus
    Gaussian noise ``e ~ N(0, sigma^2)`` on every joint;
-4. base parameters: the columns of the stacked regressor ``W`` that are linearly independent
-   of the preceding ones (diagonal of the QR factor of W), ``W = W_b [E, beta]``, so the
-   identifiable combinations are ``pi_b = pi_1 + beta pi_2``;
+4. base parameters by :func:`torchcmtm.regressor.base_columns`: the columns of the stacked
+   regressor ``W`` that are linearly independent of the preceding ones (diagonal of the QR
+   factor of W), ``W_d = W_b beta``, so the identifiable combinations are
+   ``pi_b = pi[independent] + beta pi[dependent]``;
 5. least squares ``pi_b = argmin |W_b pi_b - tau|``, compared with the true ``pi_b``, and the
    torque prediction on a second (validation) trajectory.
 
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 
 from torchcmtm import Model, inverse_dynamics
-from torchcmtm.regressor import inertial_parameters, joint_torque_regressor
+from torchcmtm.regressor import base_columns, inertial_parameters, joint_torque_regressor
 
 PARAM_NAMES = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_yy", "I_xz", "I_yz", "I_zz")
 SIGNIFICANT = 1e-2  # relative errors are reported for base parameters with |truth| >= this
@@ -85,21 +86,6 @@ def fourier_trajectory(model: Model, seed: int, period: float = 10.0, harmonics:
     return tuple(torch.tensor(x, dtype=torch.float64) for x in (q, scale * sd, scale * sdd))
 
 
-def base_parameters(W: np.ndarray, tol: float = 1e-8):
-    """Independent columns ``idx_b``, dependent ``idx_d`` and ``beta`` with W_d = W_b beta.
-
-    A column is independent when the diagonal entry of the QR factor of ``W`` (columns in
-    order) exceeds ``tol`` times the largest one.
-    """
-    R = np.linalg.qr(W, mode="r")
-    d = np.abs(np.diag(R))
-    independent = d > tol * d.max()
-    idx_b, idx_d = np.flatnonzero(independent), np.flatnonzero(~independent)
-    beta = np.linalg.lstsq(W[:, idx_b], W[:, idx_d], rcond=None)[0]
-    beta[np.abs(beta) < 1e-10] = 0.0
-    return idx_b, idx_d, beta
-
-
 def describe(model: Model, idx_b, idx_d, beta) -> list[str]:
     """A readable name of every base parameter, e.g. ``I_zz[panda_link1] + 1.0 I_yy[...]``."""
     def name(k):
@@ -143,10 +129,10 @@ def main(argv=None) -> dict:
     print(f"  stacked regressor W: {W.shape[0]} x {W.shape[1]}")
 
     print("[4/5] base parameters and least squares")
-    idx_b, idx_d, beta = base_parameters(W)
+    bp = base_columns(torch.from_numpy(W))
+    idx_b, idx_d, beta = bp.independent.numpy(), bp.dependent.numpy(), bp.beta.numpy()
     Wb = W[:, idx_b]
-    p = pi_true.numpy()
-    pib_true = p[idx_b] + beta @ p[idx_d]
+    pib_true = bp.reduce(pi_true).numpy()
     pib_hat, *_ = np.linalg.lstsq(Wb, tau_meas.reshape(-1), rcond=None)
     cond = float(np.linalg.cond(Wb))
     std = args.sigma * np.sqrt(np.diag(np.linalg.inv(Wb.T @ Wb)))

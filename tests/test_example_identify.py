@@ -23,6 +23,8 @@ import pytest
 import torch
 from robots import urdf_path
 
+from torchcmtm.regressor import base_columns
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "identify_panda.py"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -67,7 +69,8 @@ def test_base_parameters_and_estimates_agree_with_pinocchio(example, run):
     assert np.abs(W @ p - tau.reshape(-1)).max() < 1e-10
     assert np.linalg.matrix_rank(W) == metrics["n_base_parameters"] == 51
 
-    idx_b, idx_d, beta = example.base_parameters(W)
+    bp = base_columns(torch.from_numpy(W))
+    idx_b, idx_d, beta = bp.independent.numpy(), bp.dependent.numpy(), bp.beta.numpy()
     truth = p[idx_b] + beta @ p[idx_d]
     rows = metrics["base_parameters"]
     np.testing.assert_allclose([r["truth"] for r in rows], truth, rtol=1e-9, atol=1e-12)

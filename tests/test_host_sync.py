@@ -77,6 +77,7 @@ def _cases(m):
     q, qd, qdd, tau = (0.3 * torch.randn(B, m.nv, generator=g, dtype=F64).to(m.device)
                        for _ in range(4))
     frames = list(m.frames)[:2]
+    wrench = 0.1 * torch.randn(m.n_links, 6, generator=g, dtype=F64).to(m.device)
     qg = q.clone().requires_grad_(True)
 
     def backward(out):
@@ -91,6 +92,8 @@ def _cases(m):
         "inverse_dynamics": lambda: tc.inverse_dynamics(m, q, qd, qdd),
         "frame_motion": lambda: tc.frame_motion(m, tc.forward_kinematics(m, q, qd, qdd),
                                                 frames),
+        "classical_acceleration": lambda: tc.classical_acceleration(*tc.frame_motion(
+            m, tc.forward_kinematics(m, q, qd, qdd), frames)[2:]),
         "torque_jacobian": lambda: tc.torque_jacobian(m, q, qd, qdd),
         "torque_jacobian_q_rows": lambda: tc.torque_jacobian(m, q, qd, qdd, coords="q",
                                                              rows=[m.joint_names[0], 2]),
@@ -103,6 +106,9 @@ def _cases(m):
         "forward_dynamics_derivatives_q": lambda: tc.forward_dynamics_derivatives(
             m, q, qd, tau, coords="q"),
         "rollout": lambda: tc.rollout(m, q, qd, tau[:, None].expand(B, 3, m.nv), 0.01),
+        "rollout_callables": lambda: tc.rollout(
+            m, q, qd, lambda k, q, qd: -q - qd, 0.01, n_steps=3,
+            f_ext=lambda k, q, qd: wrench * qd[..., :1, None]),
         "centroidal_derivatives": lambda: tc.centroidal_derivatives(m, q, qd, qdd),
         "com_jacobian": lambda: tc.com_jacobian(m, q),
         "joint_wrench_regressor": lambda: tc.joint_wrench_regressor(m, q, qd, qdd),

@@ -12,7 +12,15 @@ import pytest
 import robots as rb
 import torch
 
-from torchcmtm import JointType, Model, forward_kinematics, frame_motion
+from torchcmtm import (
+    JointType,
+    Model,
+    classical_acceleration,
+    forward_kinematics,
+    frame_motion,
+    integrate,
+    inverse_dynamics,
+)
 from torchcmtm.spatial import so3_exp, so3_log
 
 F64 = torch.float64
@@ -209,6 +217,48 @@ def test_frame_motion_matches_pinocchio(name):
         close(fm.v[k], np.array(pin.getFrameVelocity(pm, data, fid, pin.LOCAL).vector), 1e-13)
         close(fm.vd[k], np.array(pin.getFrameAcceleration(pm, data, fid, pin.LOCAL).vector),
               1e-13)
+        close(classical_acceleration(fm.v[k], fm.vd[k]), np.array(
+            pin.getFrameClassicalAcceleration(pm, data, fid, pin.LOCAL).vector), 1e-13)
+
+
+@pytest.mark.parametrize("name", ["solo12", "tree"])
+def test_classical_acceleration_is_the_second_derivative_of_the_position(name):
+    """``R [a + w x u]`` is ``p''`` along ``q(t) = q (+) (t qd + t^2/2 qdd)`` (forward-mode AD
+    twice in t; a free root and spherical joints included), and with the kinematics of the
+    inverse dynamics the first half is ``R^T (p'' - g)``, an accelerometer's reading."""
+    model = rb.torch_model(name) if name != "tree" else rb.tree("branched_mixed", seed=9)[2]
+    names = [n for n, f in model.frames.items() if f.link >= 0]
+    q, qd, qdd = rb.random_state(model, 13)
+
+    def position(t):
+        qt = integrate(model, q, t * qd + 0.5 * t * t * qdd)
+        return frame_motion(model, forward_kinematics(model, qt), names).p
+
+    t0 = torch.zeros((), dtype=F64)
+    p_dd = torch.func.jacfwd(torch.func.jacfwd(position))(t0)
+    fm = frame_motion(model, forward_kinematics(model, q, qd, qdd), names)
+    a = classical_acceleration(fm.v, fm.vd)
+    close((fm.R @ a[..., :3, None])[..., 0], p_dd, 1e-12)
+    close(a[..., 3:], fm.vd[..., 3:], 0)
+    g = torch.tensor([0.3, -0.2, -9.81], dtype=F64)
+    dyn = frame_motion(model, inverse_dynamics(model, q, qd, qdd, gravity=g).kin, names)
+    close(classical_acceleration(dyn.v, dyn.vd)[..., :3],
+          (fm.R.transpose(-1, -2) @ (p_dd - g)[..., None])[..., 0], 1e-12)
+
+
+def test_classical_acceleration_batches_and_refuses_bad_input():
+    v = torch.randn(4, 1, 6, dtype=F64)
+    vd = torch.randn(3, 6, dtype=F64)
+    out = classical_acceleration(v, vd)
+    assert out.shape == (4, 3, 6)
+    close(out[2, 1], classical_acceleration(v[2, 0], vd[1]), 0)
+    close(out[2, 1, :3], vd[1, :3] + torch.linalg.cross(v[2, 0, 3:], v[2, 0, :3]), 1e-15)
+    with pytest.raises(ValueError, match=r"vd must have shape \(\*, 6\), got \(3, 3\)"):
+        classical_acceleration(v, vd[:, :3])
+    with pytest.raises(TypeError, match="v must be a floating-point tensor"):
+        classical_acceleration([0.0] * 6, vd)
+    with pytest.raises(TypeError, match="one dtype"):
+        classical_acceleration(v.float(), vd)
 
 
 def test_frame_motion_builder_frames_and_world_frames():

@@ -1,6 +1,7 @@
 """Inertial-parameter regressors: parameters vs Inertia.toDynamicParameters, the torque
 regressor vs computeJointTorqueRegressor, Y pi == inverse dynamics (torques and joint
-wrenches), Y == autograd of inverse dynamics w.r.t. pi, the 6x10 link block; shapes."""
+wrenches), Y == autograd of inverse dynamics w.r.t. pi, the 6x10 link block; shapes; base
+parameters (a hand-derived planar arm, the SVD rank, new states)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from torch.func import jacfwd
 
 from torchcmtm import Model, ModelBuilder, inverse_dynamics
 from torchcmtm.regressor import (
+    base_columns,
+    base_parameters,
     inertia_from_parameters,
     inertial_parameters,
     joint_torque_regressor,
@@ -238,3 +241,98 @@ def test_inertial_parameters_needs_a_model(model):
 def test_link_regressor_argument_errors(v, vd, exc, pattern):
     with pytest.raises(exc, match=pattern):
         link_regressor(v, vd)
+
+
+# --- base parameters -----------------------------------------------------------------------
+
+
+def _planar_2r(length: float = 0.8):
+    """Two revolute joints about parallel z axes, the second at (length, 0, 0) of link 1."""
+    g = torch.Generator().manual_seed(5)
+    b = ModelBuilder(name="planar_2r")
+    b.add_root("base")
+    for name, parent, p in (("j1", "base", (0.0, 0.0, 0.0)), ("j2", "l1", (length, 0.0, 0.0))):
+        R = so3_exp(torch.randn(3, generator=g, dtype=F64))
+        moments = torch.tensor([0.05, 0.06, 0.08], dtype=F64)
+        b.add_joint(name, parent, "l" + name[1], "revolute", axis=(0, 0, 1), p=p,
+                    mass=float(1 + torch.rand((), generator=g)),
+                    com=torch.randn(3, generator=g, dtype=F64) * 0.2,
+                    inertia=R @ torch.diag(moments) @ R.T)
+    return b.build()
+
+
+@pytest.mark.parametrize("gravity", ["in_plane", "none", "along_the_axes"])
+def test_base_parameters_of_a_planar_two_link_arm(gravity):
+    """The base parameters of a planar 2R arm, derived by hand: link 1 only rotates about
+    z, so of its parameters only ZZ1 and, through gravity in the plane, MX1 and MY1 act;
+    link 2's mass acts only through its origin, which moves on a circle of radius l, as
+    ``m2 l^2`` about joint 1 and, with gravity, as ``l m2`` next to MX1.  So with gravity in
+    the plane ``ZZ1 + l^2 m2, MX1 + l m2, MY1, MX2, MY2, ZZ2`` (6); without gravity, or
+    with gravity along the joint axes, ``ZZ1 + l^2 m2, MX2, MY2, ZZ2`` (4).  Indices in the
+    regressor's column order ``[m, mc_x, mc_y, mc_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]``
+    per link."""
+    length = 0.8
+    model = _planar_2r(length)
+    g = {"in_plane": (0.0, -9.81, 0.0), "none": None, "along_the_axes": (0.0, 0.0, -9.81)}
+    bp = base_parameters(model, gravity=g[gravity], generator=torch.Generator().manual_seed(0))
+    pi = inertial_parameters(model)
+    m2, mx1, zz1 = pi[10], pi[1], pi[9]
+    if gravity == "in_plane":
+        assert bp.independent.tolist() == [1, 2, 9, 11, 12, 19]
+        close(bp.reduce(pi), torch.stack((mx1 + length * m2, pi[2], zz1 + length ** 2 * m2,
+                                          pi[11], pi[12], pi[19])), 1e-12)
+    else:
+        assert bp.independent.tolist() == [9, 11, 12, 19]
+        close(bp.reduce(pi), torch.stack((zz1 + length ** 2 * m2, pi[11], pi[12], pi[19])),
+              1e-12)
+    assert sorted(bp.independent.tolist() + bp.dependent.tolist()) == list(range(20))
+    beta = torch.zeros(bp.beta.shape, dtype=F64)         # only m2 acts, with MX1 and ZZ1
+    rows, col = bp.independent.tolist(), bp.dependent.tolist().index(10)
+    beta[rows.index(9), col] = length ** 2
+    if gravity == "in_plane":
+        beta[rows.index(1), col] = length
+    close(bp.beta, beta, 1e-12)
+    assert (bp.beta[beta == 0] == 0).all()               # rounding of exact zeros removed
+    single = base_parameters(model.to(torch.float32), gravity=g[gravity])   # float64 inside
+    assert single.independent.tolist() == bp.independent.tolist()
+    assert single.beta.dtype == F64
+
+
+@pytest.mark.parametrize("name", ["panda", "solo12", "talos_reduced"])
+def test_base_regressor_reproduces_the_torques_of_new_states(name):
+    """On states that the base parameters were not computed from, ``Y_b pi_b`` is the
+    inverse dynamics; their number is the rank of the stacked regressor by SVD."""
+    model = rb.torch_model(name)
+    bp = base_parameters(model, generator=torch.Generator().manual_seed(1))
+    q, qd, qdd = rb.random_state(model, 7, batch=(40,))
+    Y = joint_torque_regressor(model, q, qd, qdd)
+    tau = inverse_dynamics(model, q, qd, qdd).tau
+    close(bp.columns(Y) @ bp.reduce(inertial_parameters(model)), tau, 1e-10)
+    close(Y[..., bp.dependent], bp.columns(Y) @ bp.beta, 1e-9)
+    assert int(torch.linalg.matrix_rank(Y.flatten(0, 1))) == bp.independent.numel()
+    assert int(torch.linalg.matrix_rank(bp.columns(Y).flatten(0, 1))) == bp.independent.numel()
+    W = Y.flatten(0, 1)
+    again = base_columns(W)                              # the same set from other states
+    assert again.independent.tolist() == bp.independent.tolist()
+
+
+def test_base_parameters_argument_errors():
+    model = _planar_2r()
+    with pytest.raises(ValueError, match="n_samples must be at least 10 L / nv = 10"):
+        base_parameters(model, n_samples=9)
+    with pytest.raises(TypeError, match="n_samples must be an int"):
+        base_parameters(model, n_samples=10.0)
+    with pytest.raises(ValueError, match="parameter batch"):
+        base_parameters(model.replace(mass=model.mass.expand(3, -1)))
+    with pytest.raises(ValueError, match=r"W must be a stacked regressor \(n, 10 L\) with at "
+                                         r"least as many rows as columns, got \(5, 20\)"):
+        base_columns(torch.zeros(5, 20, dtype=F64))
+    with pytest.raises(ValueError, match="W must have shape"):
+        base_columns(torch.zeros(30, 7, dtype=F64))
+    with pytest.raises(ValueError, match=r"tol must be in \(0, 1\)"):
+        base_columns(torch.randn(30, 20, dtype=F64), tol=0.0)
+    bp = base_parameters(model)
+    with pytest.raises(ValueError, match=r"pi must have shape \(\*, 20\)"):
+        bp.reduce(torch.zeros(30, dtype=F64))
+    with pytest.raises(TypeError, match="Y must be a floating-point tensor"):
+        bp.columns(torch.zeros(4, 20, dtype=torch.long))

@@ -457,26 +457,97 @@ def test_rollout_matches_pinocchio_scheme(loads):
     close(traj.qd[-1], v, 1e-11)
 
 
+def test_rollout_with_wrenches_of_time_and_state_matches_pinocchio():
+    """A callable f_ext: a damper on the free base (its wrench from the base's local twist,
+    ``qd[:6]``) plus a wrench on a lower leg that turns with the step index, on solo12 against
+    the same scheme with pin.aba and the same wrenches; the rollout returns the torques it
+    applied."""
+    pm, model = pin.Model(rb.cached_pin_model("solo12")), rb.torch_model("solo12")
+    q0, qd0, _ = rb.random_state(model, 41)
+    g = torch.Generator().manual_seed(42)
+    steps, dt = 30, 5e-3
+    tau = torch.randn(steps, model.nv, generator=g, dtype=F64)
+    damping = torch.tensor([3.0, 2.0, 4.0, 0.5, 0.3, 0.4], dtype=F64)
+    foot = model.link_index("FR_LOWER_LEG")
+    push = torch.tensor([0.0, 1.5, -2.0, 0.1, 0.0, 0.2], dtype=F64)
+
+    def wrenches(k, q, qd):
+        f = torch.zeros(q.shape[:-1] + (model.n_links, 6), dtype=F64)
+        f[..., 0, :] = -damping * qd[..., :6]
+        f[..., foot, :] = math.cos(0.3 * k) * push
+        return f
+
+    traj = rollout(model, q0, qd0, tau, dt, f_ext=wrenches)
+    close(traj.tau, tau, 0)
+    data = pm.createData()
+    qp, v = rb.pin_config(model, q0), rb.np64(qd0)
+    for k in range(steps):
+        f = wrenches(k, model.q_from_pinocchio(torch.tensor(qp)), torch.tensor(v))
+        a = pin.aba(pm, data, qp, v, rb.np64(tau[k]), rb.pin_forces(f))
+        v = v + dt * a
+        qp = pin.integrate(pm, qp, dt * v)
+        close(traj.qdd[k], a, 1e-11)
+    close(traj.q[-1], model.q_from_pinocchio(torch.tensor(qp)), 1e-12)
+    close(traj.qd[-1], v, 1e-11)
+    constant = rollout(model, q0, qd0, tau, dt, f_ext=wrenches(0, q0, torch.zeros_like(qd0)))
+    assert rb.rel_err(constant.q, traj.q) > 1e-6                 # the wrenches do change
+
+
+def test_rollout_wrench_callable_errors_name_it():
+    model, q0, qd0 = _pendulum_state((2,))
+    L = model.n_links
+    with pytest.raises(ValueError, match=r"f_ext\(k, q, qd\) must be a tensor of shape "
+                                         rf"\(\*B, {L}, 6\), got \({L + 1}, 6\)"):
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=2,
+                f_ext=lambda k, q, qd: torch.zeros(L + 1, 6, dtype=F64))
+    with pytest.raises(ValueError, match=r"f_ext\(k, q, qd\) has batch shape \(3,\), which "
+                                         r"does not broadcast with the batch shape \(2,\)"):
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=2,
+                f_ext=lambda k, q, qd: torch.zeros(3, L, 6, dtype=F64))
+    with pytest.raises(TypeError, match=r"f_ext\(k, q, qd\) must have the model's dtype"):
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=2,
+                f_ext=lambda k, q, qd: torch.zeros(L, 6, dtype=torch.float32))
+    with pytest.raises(ValueError, match="gravity"):         # checked before any step
+        rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=0, gravity=[1.0, 2.0],
+                f_ext=lambda k, q, qd: torch.zeros(L, 6, dtype=F64))
+    calls = []
+    rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=3,
+            f_ext=lambda k, q, qd: calls.append(k) or torch.zeros(L, 6, dtype=F64))
+    assert calls == [0, 1, 2]
+
+
 def test_rollout_controller_and_gradients():
-    """A callable PD controller; gradients through the rollout with both backwards."""
+    """A callable PD controller and a callable damping wrench on the second link; gradients
+    w.r.t. the gains, the damping and q0 through the rollout with both backwards; the
+    rollout's torques are the controller's outputs at the returned states."""
     model = _double_pendulum()
     gains = torch.tensor([20.0, 5.0], dtype=F64, requires_grad=True)
+    damping = torch.tensor(0.7, dtype=F64, requires_grad=True)
     q0 = torch.tensor([0.4, -0.2], dtype=F64, requires_grad=True)
     qd0 = torch.zeros(2, dtype=F64)
 
     def pd(k, q, qd):
         return -gains[0] * q - gains[1] * qd
 
+    def damper(k, q, qd):                    # a torque about the second joint's axis (y)
+        f = torch.zeros(model.n_links, 6, dtype=F64)
+        return f.index_put((torch.tensor([model.link_index("l2")]), torch.tensor([4])),
+                           -damping * qd[..., 1:])
+
     out = []
     for analytical in (True, False):
-        traj = rollout(model, q0, qd0, pd, 1e-2, n_steps=30, analytical_grad=analytical)
+        traj = rollout(model, q0, qd0, pd, 1e-2, n_steps=30, f_ext=damper,
+                       analytical_grad=analytical)
         loss = traj.q[-1].square().sum()
-        out.append((loss.detach(), *torch.autograd.grad(loss, (gains, q0))))
+        out.append((loss.detach(), *torch.autograd.grad(loss, (gains, damping, q0))))
     close(out[0][0], out[1][0], 1e-15)
     for a, b in zip(out[0][1:], out[1][1:]):
         close(a, b, 1e-11)
+    assert float(out[0][2].abs()) > 1e-4                     # the wrench is in the graph
+    with torch.no_grad():
+        close(traj.tau, torch.stack([pd(k, traj.q[k], traj.qd[k]) for k in range(30)]), 0)
     empty = rollout(model, q0, qd0, torch.zeros(0, 2, dtype=F64), 1e-2)
-    assert empty.q.shape == (1, 2) and empty.qdd.shape == (0, 2)
+    assert empty.q.shape == (1, 2) and empty.qdd.shape == empty.tau.shape == (0, 2)
     assert math.isfinite(float(out[0][0]))
 
 

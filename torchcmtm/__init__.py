@@ -25,7 +25,13 @@ from .jacobians import (
     torque_vjp,
     velocity_from_qdot,
 )
-from .kinematics import FrameMotion, Kinematics, forward_kinematics, frame_motion
+from .kinematics import (
+    FrameMotion,
+    Kinematics,
+    classical_acceleration,
+    forward_kinematics,
+    frame_motion,
+)
 from .layers import (
     ForwardKinematics,
     InverseDynamics,
@@ -36,6 +42,9 @@ from .layers import (
 )
 from .model import Frame, JointType, Model, ModelBuilder
 from .regressor import (
+    BaseParameters,
+    base_columns,
+    base_parameters,
     inertia_from_parameters,
     inertial_parameters,
     joint_torque_regressor,
@@ -60,6 +69,7 @@ __all__ = [
     "Frame",
     "forward_kinematics",
     "frame_motion",
+    "classical_acceleration",
     "Kinematics",
     "FrameMotion",
     "inverse_dynamics",
@@ -96,6 +106,9 @@ __all__ = [
     "inertia_from_parameters",
     "joint_torque_regressor",
     "joint_wrench_regressor",
+    "base_parameters",
+    "base_columns",
+    "BaseParameters",
     "center_of_mass",
     "com_jacobian",
     "centroidal_momentum",

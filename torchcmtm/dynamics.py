@@ -47,22 +47,23 @@ def world_inertias(model: Model, R: Tensor, p: Tensor) -> tuple[Tensor, Tensor, 
     return m.expand(R.shape[:-2]), h, Ibar
 
 
-def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None) -> Tensor | None:
-    """Validate external link wrenches ``(*B, L, 6)`` (or None); with ``batch``, the state's
-    batch shape, a batch that does not broadcast with it is refused.  Under
-    :func:`~torchcmtm.check_finite`, non-finite wrenches are too."""
+def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None, name: str = "f_ext"
+                ) -> Tensor | None:
+    """Validate external link wrenches ``(*B, L, 6)`` (or None), named ``name`` in the
+    errors; with ``batch``, the state's batch shape, a batch that does not broadcast with it
+    is refused.  Under :func:`~torchcmtm.check_finite`, non-finite wrenches are too."""
     if f_ext is None:
         return None
     if not isinstance(f_ext, Tensor) or f_ext.ndim < 2 or f_ext.shape[-2:] != (model.n_links, 6):
         shape = tuple(f_ext.shape) if isinstance(f_ext, Tensor) else type(f_ext).__name__
-        raise ValueError(f"f_ext must be a tensor of shape (*B, {model.n_links}, 6), "
+        raise ValueError(f"{name} must be a tensor of shape (*B, {model.n_links}, 6), "
                          f"got {shape}")
     if f_ext.dtype != model.dtype or f_ext.device != model.device:
-        raise TypeError(f"f_ext must have the model's dtype {model.dtype} and device "
+        raise TypeError(f"{name} must have the model's dtype {model.dtype} and device "
                         f"{model.device}, got {f_ext.dtype} on {f_ext.device}")
     if batch is not None:
-        check_broadcast("f_ext", f_ext.shape[:-2], batch)
-    check_values("f_ext", f_ext)
+        check_broadcast(name, f_ext.shape[:-2], batch)
+    check_values(name, f_ext)
     return f_ext
 
 

@@ -17,9 +17,9 @@ import torch
 from torch import Tensor
 
 from ._batching import under_func_transform
-from ._checks import as_state, as_vector, check_broadcast, constant_tensor
+from ._checks import as_state, as_vector, check_broadcast, check_floating, constant_tensor
 from .model import JointType, Model
-from .spatial import A_inv_rows, A_inv_vec, A_vec, cross_motion, mm, rot, skew, so3_exp
+from .spatial import A_inv_rows, A_inv_vec, A_vec, cross, cross_motion, mm, rot, skew, so3_exp
 
 
 class Kinematics(NamedTuple):
@@ -410,6 +410,29 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
                        v.expand(batch + v.shape[-2:]), vd.expand(batch + vd.shape[-2:]))
 
 
+def classical_acceleration(v: Tensor, vd: Tensor) -> Tensor:
+    """The classical acceleration of a frame's origin from its local twist and acceleration.
+
+    With ``v = [u; w]`` and ``vd = [a; wd]`` (*, 6), a frame's local twist and its time
+    derivative (eqs. 46, 48: ``Kinematics.v, vd``, ``FrameMotion.v, vd``), the origin's
+    acceleration in the frame's axes is ``R^T p'' = a + w x u`` (``vd`` is the spatial
+    acceleration, the derivative of the twist at a fixed point of the body, not the origin's
+    acceleration); returns ``[a + w x u; wd]`` (*, 6), Pinocchio's
+    ``getFrameClassicalAcceleration(..., LOCAL)``; ``R @`` its first half is ``p''`` in the
+    world.  With the kinematics of :func:`~torchcmtm.inverse_dynamics`, whose ``vd``
+    includes the base acceleration ``[-g; 0]``, the first half is ``R^T (p'' - g)``, what an
+    accelerometer at the frame reads.
+    """
+    check_floating("v", v, "(*, 6)", 6)
+    check_floating("vd", vd, "(*, 6)", 6)
+    if v.dtype != vd.dtype or v.device != vd.device:
+        raise TypeError(f"v and vd must have one dtype and device, got {v.dtype} on {v.device} "
+                        f"and {vd.dtype} on {vd.device}")
+    u, w = v[..., :3], v[..., 3:]
+    return torch.cat((vd[..., :3] + cross(w, u), vd[..., 3:].expand(
+        torch.broadcast_shapes(v.shape, vd.shape)[:-1] + (3,))), dim=-1)
+
+
 def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) -> Tensor | None:
     """Base CMTM acceleration ``[-g; 0]`` (docs/equations.md sec. 7.5) from gravity (*, 3), or None;
     with ``batch``, the state's batch shape, a gravity batch that does not broadcast with
@@ -423,5 +446,6 @@ def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) ->
 
 
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
+           "classical_acceleration",
            "joint_transforms", "joint_poses", "link_poses", "frame_placements", "world_motion",
            "world_motion_at", "subtree_sum", "ancestor_sum", "world_axes", "centred_positions"]

@@ -21,14 +21,22 @@ and the torques are ``tau_r = K_r^T f_{link(r)}^{p} = a_r^T A_j^{-T} f_j^{p}`` (
 world axes ``a_r``.  Both regressors are therefore assembled from world-frame blocks
 ``A_k^{-T} Phi_k`` and the ancestor table, without a recursion.  Parameters of link k occupy
 columns ``10 k .. 10 k + 9`` (model order, Pinocchio's joint order).
+
+Not every parameter acts on the torques, and some act only in fixed combinations (e.g. a
+child's mass with its parent's first moment): :func:`base_parameters` finds the
+identifiable combinations ``pi_b`` with ``Y pi = Y_b pi_b`` numerically, from the QR
+factor of regressors stacked over random states.
 """
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
-from ._checks import as_state, check_floating, check_model, check_values
+from ._checks import as_real, as_state, check_floating, check_int, check_model, check_values
 from .dynamics import GRAVITY
 from .kinematics import Kinematics, base_acceleration, centred_positions, kinematics, world_axes
 from .model import Model
@@ -169,7 +177,114 @@ def joint_wrench_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
     return apply_A_T(kin.R, kin.p, blocks)                           # A_j^T (world wrench)
 
 
+class BaseParameters(NamedTuple):
+    """The identifiable combinations of the inertial parameters (base parameters).
+
+    independent (n_b,), dependent (n_d,): column indices of the regressor (long, on the CPU);
+    beta (n_b, n_d): ``Y[..., dependent] = Y[..., independent] @ beta`` for every state, so
+    ``Y pi = Y_b pi_b`` with ``Y_b = Y[..., independent]`` and
+    ``pi_b = pi[independent] + beta @ pi[dependent]``.  A dependent column with a zero beta
+    column does not act at all (e.g. the mass of a fixed arm's first link, whose origin
+    does not move).
+    """
+
+    independent: Tensor
+    dependent: Tensor
+    beta: Tensor
+
+    def _check(self, name: str, x: Tensor) -> None:
+        n = self.independent.numel() + self.dependent.numel()
+        check_floating(name, x, f"(*, {n})", n)
+
+    def reduce(self, pi: Tensor) -> Tensor:
+        """``pi_b (*, n_b)`` of inertial parameters ``pi (*, 10 L)``."""
+        self._check("pi", pi)
+        return pi[..., self.independent.to(pi.device)] + pi[..., self.dependent.to(
+            pi.device)] @ self.beta.to(pi).mT
+
+    def columns(self, Y: Tensor) -> Tensor:
+        """The base regressor ``Y_b (*, n_b)``: the independent columns of ``Y (*, 10 L)``."""
+        self._check("Y", Y)
+        return Y[..., self.independent.to(Y.device)]
+
+
+def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
+    """Base parameters of a stacked regressor ``W (n, 10 L)`` (Gautier's numerical method).
+
+    Column k of W is independent when the k-th diagonal entry of the QR factor of W (columns
+    in their order) exceeds ``tol`` times the largest one: it is not a combination of the
+    columns before it.  ``tol`` defaults to the square root of W's machine epsilon (1.5e-8
+    in float64, 3.5e-4 in float32).  ``beta`` is the least-squares solution of
+    ``W_b beta = W_d``; an entry is set to zero where its column's part of ``W_d``,
+    ``|beta_ij| |W_b[:, i]|``, is below ``tol`` times the largest diagonal entry (the
+    rounding of an exact zero).  The result is that of the states stacked in W: states
+    that do not excite a combination leave it out; :func:`base_parameters` samples generic
+    states (Gautier, "Numerical calculation of the base inertial parameters of robots",
+    1991).
+    """
+    check_floating("W", W, "(n, 10 L)")
+    if W.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"W must be float32 or float64 (QR factorisation), got {W.dtype}")
+    if W.ndim != 2 or W.shape[0] < W.shape[1]:
+        raise ValueError(f"W must be a stacked regressor (n, 10 L) with at least as many rows "
+                         f"as columns, got {tuple(W.shape)}")
+    tol = math.sqrt(torch.finfo(W.dtype).eps) if tol is None else as_real("tol", tol)
+    if not 0 < tol < 1:
+        raise ValueError(f"tol must be in (0, 1), got {tol}")
+    d = torch.linalg.qr(W, mode="r")[1].diagonal().abs()
+    keep = (d > tol * d.max()).cpu()
+    idx = torch.arange(W.shape[1])
+    ib, id_ = idx[keep], idx[~keep]
+    Wb = W[:, ib.to(W.device)]
+    beta = torch.linalg.lstsq(Wb, W[:, id_.to(W.device)]).solution
+    acts = beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > tol * d.max()
+    return BaseParameters(ib, id_, torch.where(acts, beta, 0.0))
+
+
+def _random_states(model: Model, n: int, generator: torch.Generator | None
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """n generic states: q uniform within finite joint limits (in [-pi, pi] where a limit is
+    infinite), qd and qdd standard normal; drawn on the CPU."""
+    lo, hi = model.q_lower.cpu(), model.q_upper.cpu()
+    finite = torch.isfinite(lo) & torch.isfinite(hi)
+    lo = torch.where(finite, lo, -math.pi)
+    hi = torch.where(finite, hi, math.pi)
+    u = torch.rand(n, model.nv, generator=generator, dtype=model.dtype)
+    qd, qdd = torch.randn(2, n, model.nv, generator=generator, dtype=model.dtype)
+    return tuple(x.to(model.device) for x in (lo + (hi - lo) * u, qd, qdd))
+
+
+def base_parameters(model: Model, n_samples: int = 100, gravity=GRAVITY,
+                    tol: float | None = None, generator: torch.Generator | None = None
+                    ) -> BaseParameters:
+    """The model's base parameters: :func:`base_columns` of the joint-torque regressors of
+    ``n_samples`` random states (uniform within the joint limits, standard normal velocities
+    and accelerations), stacked, computed in float64 (``beta`` is float64).
+
+    Which combinations are identifiable depends on the kinematic structure and on gravity
+    (without gravity the first moments that only gravity excites drop out), not on the
+    masses and inertias.  Needs ``n_samples * nv >= 10 L``, a model without a parameter
+    batch and one gravity vector (3,) or None.
+    """
+    check_model(model)
+    if model.param_batch != torch.Size():
+        raise ValueError(f"base_parameters: the model has a parameter batch "
+                         f"{tuple(model.param_batch)}; give one model")
+    n = check_int("n_samples", n_samples, 1)
+    if n * model.nv < 10 * model.n_links:
+        raise ValueError(f"n_samples must be at least 10 L / nv = "
+                         f"{math.ceil(10 * model.n_links / model.nv)} for this model, got {n}")
+    model = model.to(torch.float64)
+    if isinstance(gravity, Tensor):
+        gravity = gravity.to(torch.float64)
+    Y = joint_torque_regressor(model, *_random_states(model, n, generator), gravity)
+    return base_columns(Y.flatten(0, 1), tol)
+
+
 __all__ = [
+    "BaseParameters",
+    "base_columns",
+    "base_parameters",
     "link_regressor",
     "inertial_parameters",
     "inertia_from_parameters",

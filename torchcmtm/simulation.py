@@ -41,7 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
-from .dynamics import GRAVITY, check_loads, inverse_dynamics, world_inertias
+from .dynamics import GRAVITY, check_f_ext, check_loads, inverse_dynamics, world_inertias
 from .jacobians import (
     COORDS,
     _coordinate_jet,
@@ -466,19 +466,48 @@ def _check_steps(n_steps) -> int:
 
 
 class Rollout(NamedTuple):
-    """A simulated trajectory: q (*B, T+1, nq), qd (*B, T+1, nv), qdd (*B, T, nv)."""
+    """A simulated trajectory: q (*B, T+1, nq), qd (*B, T+1, nv), qdd (*B, T, nv), and tau
+    (*B, T, nv), the torques applied at each step (a controller's outputs)."""
 
     q: Tensor
     qd: Tensor
     qdd: Tensor
+    tau: Tensor
+
+
+def _step_torques(model: Model, tau, n_steps, batch: torch.Size
+                  ) -> tuple[Callable[[int, Tensor, Tensor], Tensor], int, torch.Size]:
+    """``tau`` of :func:`rollout` checked: the torques of step k as a function of
+    ``(k, q_k, qd_k)``, the number of steps, and the batch shape of the state and the
+    torques (a callable's outputs are checked at each step)."""
+    if callable(tau):
+        if n_steps is None:
+            raise ValueError("rollout: n_steps is required when tau is a callable")
+
+        def torque(k, q, qd):
+            return _as_tau(model, tau(k, q, qd), torch.broadcast_shapes(
+                batch, q.shape[:-1], qd.shape[:-1]), "tau(k, q, qd)")
+        return torque, _check_steps(n_steps), batch
+    if not isinstance(tau, Tensor):
+        raise TypeError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a callable "
+                        f"tau(k, q, qd), got {type(tau).__name__}")
+    if tau.ndim < 2 or tau.shape[-1] != model.nv:
+        raise ValueError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a "
+                         f"callable, got {tuple(tau.shape)}")
+    tau = _tensor("tau", tau, model, model.nv)                      # dtype, device
+    check_broadcast("tau", tau.shape[:-2], batch)
+    steps = tau.shape[-2]
+    if n_steps is not None and _check_steps(n_steps) != steps:
+        raise ValueError(f"n_steps = {n_steps} but tau has {steps} steps")
+    return (lambda k, q, qd: tau[..., k, :]), steps, torch.broadcast_shapes(batch, tau.shape[:-2])
 
 
 def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: float,
-            n_steps: int | None = None, gravity=GRAVITY, f_ext: Tensor | None = None,
+            n_steps: int | None = None, gravity=GRAVITY, f_ext: Tensor | Callable | None = None,
             analytical_grad: bool = False) -> Rollout:
     """Simulate with the semi-implicit Euler scheme on the joint group.
 
-        qdd_k     = FD(q_k, qd_k, tau_k)
+        qdd_k     = FD(q_k, qd_k, tau_k, f_ext_k)
         qd_{k+1}  = qd_k + dt qdd_k
         q_{k+1}   = q_k (+) dt qd_{k+1}                    (:func:`integrate`)
 
@@ -497,58 +526,50 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
             one that requires grad; its value is checked only inside ``check_finite()``:
             reading it would synchronise).
         n_steps: number of steps (an int >= 0); must equal T if given with a tensor ``tau``.
-        gravity, f_ext: as :func:`forward_dynamics` (f_ext constant).
+        gravity: as :func:`forward_dynamics`.
+        f_ext: local link wrenches as :func:`forward_dynamics`: a tensor (*B, L, 6), the same
+            at every step, or a callable ``f_ext(k, q_k, qd_k) -> (*B, L, 6)`` (wrenches that
+            change with time or state, e.g. a contact or damping model; its outputs are
+            checked at each step and differentiated like the rest), or None.
 
     Returns:
-        :class:`Rollout` with the T+1 states and the T accelerations.
+        :class:`Rollout` with the T+1 states, the T accelerations and the T torques.
     """
     q, qd, _, batch = as_state(model, q0, qd0, names=("q0", "qd0", "qdd"))
     dt = _check_dt(model, dt)
     check_flag("analytical_grad", analytical_grad)
-    if callable(tau):
-        if n_steps is None:
-            raise ValueError("rollout: n_steps is required when tau is a callable")
-        steps = _check_steps(n_steps)
-
-        def torque(k, q, qd):
-            return _as_tau(model, tau(k, q, qd), torch.broadcast_shapes(
-                batch, q.shape[:-1], qd.shape[:-1]), "tau(k, q, qd)")
-    else:
-        if not isinstance(tau, Tensor):
-            raise TypeError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a callable "
-                            f"tau(k, q, qd), got {type(tau).__name__}")
-        if tau.ndim < 2 or tau.shape[-1] != model.nv:
-            raise ValueError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a "
-                             f"callable, got {tuple(tau.shape)}")
-        tau = _tensor("tau", tau, model, model.nv)                  # dtype, device
-        check_broadcast("tau", tau.shape[:-2], batch)
-        steps = tau.shape[-2]
-        if n_steps is not None and _check_steps(n_steps) != steps:
-            raise ValueError(f"n_steps = {n_steps} but tau has {steps} steps")
-
-        def torque(k, q, qd):
-            return tau[..., k, :]
+    torque, steps, batch = _step_torques(model, tau, n_steps, batch)
     # checked before the steps, which may be none
-    check_loads(model, gravity, f_ext, batch if callable(tau) else
-                torch.broadcast_shapes(batch, tau.shape[:-2]))
-    qs, qds, qdds = [q], [qd], []
+    if callable(f_ext):
+        check_loads(model, gravity, None, batch)
+
+        def wrench(k, q, qd):
+            return check_f_ext(model, f_ext(k, q, qd), torch.broadcast_shapes(
+                batch, q.shape[:-1], qd.shape[:-1]), "f_ext(k, q, qd)")
+    else:
+        check_loads(model, gravity, f_ext, batch)
+
+        def wrench(k, q, qd):
+            return f_ext
+    qs, qds, qdds, taus = [q], [qd], [], []
     for k in range(steps):
-        qdd = forward_dynamics_ad(model, q, qd, torque(k, q, qd), gravity, f_ext,
+        tau_k = torque(k, q, qd)
+        qdd = forward_dynamics_ad(model, q, qd, tau_k, gravity, wrench(k, q, qd),
                                   analytical_grad=analytical_grad)
         qd = qd + dt * qdd
         q = integrate(model, q, dt * qd)
         qs.append(q)
         qds.append(qd)
         qdds.append(qdd)
-    batch = torch.broadcast_shapes(*(x.shape[:-1] for x in qs + qds + qdds))
+        taus.append(tau_k)
+    batch = torch.broadcast_shapes(*(x.shape[:-1] for x in qs + qds + qdds + taus))
 
     def stack(xs):
+        if not xs:
+            return torch.zeros(batch + (0, model.nv), dtype=q.dtype, device=q.device)
         return torch.stack([x.expand(batch + x.shape[-1:]) for x in xs], dim=-2)
 
-    if not qdds:
-        empty = torch.zeros(batch + (0, model.nv), dtype=q.dtype, device=q.device)
-        return Rollout(stack(qs), stack(qds), empty)
-    return Rollout(stack(qs), stack(qds), stack(qdds))
+    return Rollout(stack(qs), stack(qds), stack(qdds), stack(taus))
 
 
 __all__ = [
