@@ -34,7 +34,7 @@ Peak memory: each method runs in a fresh subprocess on CPU; for each batch the p
 set size is reset (``/proc/self/clear_refs``) and the result is ``VmHWM`` after the call minus
 ``VmRSS`` before it; on CUDA the growth of ``torch.cuda.max_memory_allocated``.
 
-    python bench/throughput.py                  # default (~10 min on 2 CPU cores)
+    python bench/throughput.py                  # default (~14 min on 2 CPU cores)
     python bench/throughput.py --quick          # < 2 min
     python bench/throughput.py --compile --compile-default --compile-batches 1 4096 \
         --batches 1 64 4096 --dtypes float64 --no-memory    # the README's compile run
