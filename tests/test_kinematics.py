@@ -259,6 +259,9 @@ def test_classical_acceleration_batches_and_refuses_bad_input():
         classical_acceleration([0.0] * 6, vd)
     with pytest.raises(TypeError, match="one dtype"):
         classical_acceleration(v.float(), vd)
+    with pytest.raises(ValueError, match=r"v of shape \(4, 1, 6\) and vd of shape \(2, 2, 6\) "
+                                         "do not broadcast"):
+        classical_acceleration(v, torch.zeros(2, 2, 6, dtype=F64))
 
 
 def test_frame_motion_builder_frames_and_world_frames():

@@ -5,6 +5,8 @@ parameters (a hand-derived planar arm, the SVD rank, new states)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -14,6 +16,7 @@ from torch.func import jacfwd
 
 from torchcmtm import Model, ModelBuilder, inverse_dynamics
 from torchcmtm.regressor import (
+    _random_states,
     base_columns,
     base_parameters,
     inertia_from_parameters,
@@ -316,21 +319,74 @@ def test_base_regressor_reproduces_the_torques_of_new_states(name):
     assert again.independent.tolist() == bp.independent.tolist()
 
 
+def _scaled(model, s: float):
+    """The model with every length scaled by s (offsets, centres of mass; inertia by s^2)."""
+    return model.replace(p_off=model.p_off * s, com=model.com * s,
+                         inertia=model.inertia * s * s)
+
+
+@pytest.mark.parametrize("name, scale", [("panda", 1e-3), ("solo12", 1e-2)])
+def test_base_parameters_of_a_rescaled_robot(name, scale):
+    """Lengths in millimetres or centimetres (columns of very different sizes): the same set,
+    the same zero pattern of beta from other states, and ``Y_b pi_b`` still the torques to
+    rounding (zeroing beta by the largest column instead dropped real entries: 1.1e-5)."""
+    model = rb.torch_model(name)
+    small = _scaled(model, scale)
+    bp, again = (base_parameters(small, generator=torch.Generator().manual_seed(s))
+                 for s in (2, 3))
+    assert bp.independent.tolist() == base_parameters(model).independent.tolist()
+    assert ((bp.beta == 0) == (again.beta == 0)).all()
+    q, qd, qdd = rb.random_state(small, 8, batch=(30,))
+    tau = inverse_dynamics(small, q, qd, qdd).tau
+    Y = joint_torque_regressor(small, q, qd, qdd)
+    close(bp.columns(Y) @ bp.reduce(inertial_parameters(small)), tau, 1e-12)
+    pis = inertial_parameters(small) * torch.tensor([[1.0], [0.5], [2.0]], dtype=F64)
+    close(bp.reduce(pis)[1], bp.reduce(pis[1]), 0)                 # batched parameters
+
+
+def test_base_parameters_of_a_float32_model_and_random_states_within_limits():
+    """A float32 model's rounding is not taken for a combination (tol of its dtype: with
+    float64's, panda without gravity had 49 instead of 47); the sampled states respect the
+    joint limits."""
+    model = rb.torch_model("panda")
+    ref = base_parameters(model, gravity=None)
+    single = base_parameters(model.to(torch.float32), gravity=None)
+    assert single.independent.tolist() == ref.independent.tolist()
+    g32 = torch.tensor([0.0, 0.0, -9.81], dtype=torch.float32)
+    assert base_parameters(model.to(torch.float32), gravity=g32).independent.numel() == 51
+    q, _, _ = _random_states(model, 500, torch.Generator().manual_seed(0))
+    assert ((q >= model.q_lower) & (q <= model.q_upper)).all()
+    spread = (q.amax(0) - q.amin(0)) / (model.q_upper - model.q_lower)
+    assert (spread > 0.9).all()
+
+
 def test_base_parameters_argument_errors():
     model = _planar_2r()
-    with pytest.raises(ValueError, match="n_samples must be at least 10 L / nv = 10"):
-        base_parameters(model, n_samples=9)
+    with pytest.raises(ValueError, match="n_samples must be at least 40 L / nv = 40"):
+        base_parameters(model, n_samples=39)
+    assert base_parameters(model, n_samples=40).independent.numel() == 4   # g along z
     with pytest.raises(TypeError, match="n_samples must be an int"):
         base_parameters(model, n_samples=10.0)
     with pytest.raises(ValueError, match="parameter batch"):
         base_parameters(model.replace(mass=model.mass.expand(3, -1)))
+    with pytest.raises(TypeError, match="generator must be a torch.Generator"):
+        base_parameters(model, generator=0)
+    with pytest.raises(ValueError, match=r"gravity must be one vector \(3,\) or None, got a "
+                                         r"batch of shape \(2,\)"):
+        base_parameters(model, gravity=torch.zeros(2, 3, dtype=F64))
     with pytest.raises(ValueError, match=r"W must be a stacked regressor \(n, 10 L\) with at "
-                                         r"least as many rows as columns, got \(5, 20\)"):
+                                         r"least as many rows as columns"):
         base_columns(torch.zeros(5, 20, dtype=F64))
+    with pytest.raises(ValueError, match=r"flatten\(0, -2\)"):
+        base_columns(torch.zeros(30, 2, 20, dtype=F64))
     with pytest.raises(ValueError, match="W must have shape"):
         base_columns(torch.zeros(30, 7, dtype=F64))
     with pytest.raises(ValueError, match=r"tol must be in \(0, 1\)"):
         base_columns(torch.randn(30, 20, dtype=F64), tol=0.0)
+    W = torch.randn(30, 20, dtype=F64)
+    W[3, 4] = math.nan
+    with pytest.raises(ValueError, match="W contains NaN or Inf values"):
+        base_columns(W)
     bp = base_parameters(model)
     with pytest.raises(ValueError, match=r"pi must have shape \(\*, 20\)"):
         bp.reduce(torch.zeros(30, dtype=F64))

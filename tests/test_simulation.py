@@ -510,10 +510,36 @@ def test_rollout_wrench_callable_errors_name_it():
     with pytest.raises(ValueError, match="gravity"):         # checked before any step
         rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=0, gravity=[1.0, 2.0],
                 f_ext=lambda k, q, qd: torch.zeros(L, 6, dtype=F64))
+    with pytest.raises(ValueError, match=r"f_ext\(k, q, qd\) has batch shape \(3,\)"):
+        rollout(model, q0[0], qd0[0], _zero_torque, 1e-2, n_steps=1,   # gravity's batch (2,)
+                gravity=torch.tensor([[0.0, 0.0, -9.81], [0.0, 1.0, -9.0]], dtype=F64),
+                f_ext=lambda k, q, qd: torch.zeros(3, L, 6, dtype=F64))
     calls = []
     rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=3,
             f_ext=lambda k, q, qd: calls.append(k) or torch.zeros(L, 6, dtype=F64))
     assert calls == [0, 1, 2]
+
+
+@pytest.mark.parametrize("n_steps", [0, 1])
+def test_rollout_batch_comes_from_every_input_also_without_steps(n_steps):
+    """The state, the torques, gravity, f_ext and the model's parameters all set the batch
+    of every field, with no steps as with one."""
+    model, q0, qd0 = _pendulum_state()
+    L = model.n_links
+    cases = {
+        (3,): dict(model=model.replace(mass=model.mass * torch.tensor([[1.0], [2.0], [3.0]],
+                                                                      dtype=F64))),
+        (2,): dict(gravity=torch.tensor([[0.0, 0.0, -9.81], [0.0, 1.0, -9.0]], dtype=F64)),
+        (4,): dict(f_ext=torch.zeros(4, L, 6, dtype=F64)),
+        (5,): dict(tau=torch.zeros(5, n_steps, model.nv, dtype=F64)),
+    }
+    for batch, kw in cases.items():
+        m, tau = kw.pop("model", model), kw.pop("tau", torch.zeros(n_steps, model.nv,
+                                                                   dtype=F64))
+        traj = rollout(m, q0, qd0, tau, 1e-2, **kw)
+        assert traj.q.shape == batch + (n_steps + 1, model.nq), batch
+        assert traj.qd.shape == batch + (n_steps + 1, model.nv)
+        assert traj.qdd.shape == traj.tau.shape == batch + (n_steps, model.nv)
 
 
 def test_rollout_controller_and_gradients():
@@ -538,12 +564,19 @@ def test_rollout_controller_and_gradients():
     for analytical in (True, False):
         traj = rollout(model, q0, qd0, pd, 1e-2, n_steps=30, f_ext=damper,
                        analytical_grad=analytical)
-        loss = traj.q[-1].square().sum()
+        loss = traj.q[-1].square().sum() + 1e-3 * traj.tau.square().sum()  # effort too
         out.append((loss.detach(), *torch.autograd.grad(loss, (gains, damping, q0))))
     close(out[0][0], out[1][0], 1e-15)
     for a, b in zip(out[0][1:], out[1][1:]):
         close(a, b, 1e-11)
     assert float(out[0][2].abs()) > 1e-4                     # the wrench is in the graph
+    # traj.tau carries its graph: the same loss with the torques recomputed from the states
+    traj = rollout(model, q0, qd0, pd, 1e-2, n_steps=30, f_ext=damper)
+    effort = sum(pd(k, traj.q[k], traj.qd[k]).square().sum() for k in range(30))
+    again = torch.autograd.grad(traj.q[-1].square().sum() + 1e-3 * effort,
+                                (gains, damping, q0))
+    for a, b in zip(again, out[1][1:]):
+        close(a, b, 1e-13)
     with torch.no_grad():
         close(traj.tau, torch.stack([pd(k, traj.q[k], traj.qd[k]) for k in range(30)]), 0)
     empty = rollout(model, q0, qd0, torch.zeros(0, 2, dtype=F64), 1e-2)

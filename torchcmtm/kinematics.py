@@ -428,9 +428,13 @@ def classical_acceleration(v: Tensor, vd: Tensor) -> Tensor:
     if v.dtype != vd.dtype or v.device != vd.device:
         raise TypeError(f"v and vd must have one dtype and device, got {v.dtype} on {v.device} "
                         f"and {vd.dtype} on {vd.device}")
+    try:
+        batch = torch.broadcast_shapes(v.shape[:-1], vd.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"v of shape {tuple(v.shape)} and vd of shape {tuple(vd.shape)} do "
+                         "not broadcast") from None
     u, w = v[..., :3], v[..., 3:]
-    return torch.cat((vd[..., :3] + cross(w, u), vd[..., 3:].expand(
-        torch.broadcast_shapes(v.shape, vd.shape)[:-1] + (3,))), dim=-1)
+    return torch.cat((vd[..., :3] + cross(w, u), vd[..., 3:].expand(batch + (3,))), dim=-1)
 
 
 def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) -> Tensor | None:

@@ -215,29 +215,35 @@ def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
     in their order) exceeds ``tol`` times the largest one: it is not a combination of the
     columns before it.  ``tol`` defaults to the square root of W's machine epsilon (1.5e-8
     in float64, 3.5e-4 in float32).  ``beta`` is the least-squares solution of
-    ``W_b beta = W_d``; an entry is set to zero where its column's part of ``W_d``,
-    ``|beta_ij| |W_b[:, i]|``, is below ``tol`` times the largest diagonal entry (the
-    rounding of an exact zero).  The result is that of the states stacked in W: states
-    that do not excite a combination leave it out; :func:`base_parameters` samples generic
-    states (Gautier, "Numerical calculation of the base inertial parameters of robots",
-    1991).
+    ``W_b beta = W_d``, with the rounding of exact zeros removed: a column of ``W_d`` below
+    ``1e3 eps`` times the largest diagonal entry does not act (its beta column is zero), and
+    an entry whose part of its column, ``|beta_ij| |W_b[:, i]|``, is below ``1e3 eps
+    |W_d[:, j]|`` is zero.  The result is that of the states stacked in W: states that do
+    not excite a combination leave it out; :func:`base_parameters` samples generic states
+    (Gautier, "Numerical calculation of the base inertial parameters of robots", 1991).
     """
     check_floating("W", W, "(n, 10 L)")
     if W.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"W must be float32 or float64 (QR factorisation), got {W.dtype}")
     if W.ndim != 2 or W.shape[0] < W.shape[1]:
         raise ValueError(f"W must be a stacked regressor (n, 10 L) with at least as many rows "
-                         f"as columns, got {tuple(W.shape)}")
+                         f"as columns (a regressor Y (*B, nv, 10 L) stacks as "
+                         f"Y.flatten(0, -2)), got {tuple(W.shape)}")
     tol = math.sqrt(torch.finfo(W.dtype).eps) if tol is None else as_real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
     d = torch.linalg.qr(W, mode="r")[1].diagonal().abs()
+    if not bool(torch.isfinite(d).all()):
+        raise ValueError("W contains NaN or Inf values")
     keep = (d > tol * d.max()).cpu()
     idx = torch.arange(W.shape[1])
     ib, id_ = idx[keep], idx[~keep]
-    Wb = W[:, ib.to(W.device)]
-    beta = torch.linalg.lstsq(Wb, W[:, id_.to(W.device)]).solution
-    acts = beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > tol * d.max()
+    Wb, Wd = W[:, ib.to(W.device)], W[:, id_.to(W.device)]
+    beta = torch.linalg.lstsq(Wb, Wd).solution
+    small = 1e3 * torch.finfo(W.dtype).eps
+    norm_d = torch.linalg.vector_norm(Wd, dim=0)
+    acts = (beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > small * norm_d) \
+        & (norm_d > small * d.max())
     return BaseParameters(ib, id_, torch.where(acts, beta, 0.0))
 
 
@@ -263,17 +269,28 @@ def base_parameters(model: Model, n_samples: int = 100, gravity=GRAVITY,
 
     Which combinations are identifiable depends on the kinematic structure and on gravity
     (without gravity the first moments that only gravity excites drop out), not on the
-    masses and inertias.  Needs ``n_samples * nv >= 10 L``, a model without a parameter
-    batch and one gravity vector (3,) or None.
+    masses and inertias.  Needs ``n_samples * nv >= 40 L`` (four rows per column: with
+    barely as many rows as columns random states can miss a combination), a model without a
+    parameter batch and one gravity vector (3,) or None.  ``tol`` defaults to that of the
+    model's dtype (a float32 model's rounding would pass float64's).
     """
     check_model(model)
     if model.param_batch != torch.Size():
         raise ValueError(f"base_parameters: the model has a parameter batch "
                          f"{tuple(model.param_batch)}; give one model")
     n = check_int("n_samples", n_samples, 1)
-    if n * model.nv < 10 * model.n_links:
-        raise ValueError(f"n_samples must be at least 10 L / nv = "
-                         f"{math.ceil(10 * model.n_links / model.nv)} for this model, got {n}")
+    if n * model.nv < 40 * model.n_links:
+        raise ValueError(f"n_samples must be at least 40 L / nv = "
+                         f"{math.ceil(40 * model.n_links / model.nv)} for this model, got {n}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got "
+                        f"{type(generator).__name__}")
+    base_acc = base_acceleration(model, gravity)                    # checks gravity
+    if base_acc is not None and base_acc.ndim != 1:
+        raise ValueError(f"gravity must be one vector (3,) or None, got a batch of shape "
+                         f"{tuple(base_acc.shape[:-1])}")
+    if tol is None:
+        tol = math.sqrt(torch.finfo(model.dtype).eps)
     model = model.to(torch.float64)
     if isinstance(gravity, Tensor):
         gravity = gravity.to(torch.float64)

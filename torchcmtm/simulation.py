@@ -521,33 +521,39 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
     Args:
         q0: (*B, nq), qd0: (*B, nv) initial state (qd in v layout).
         tau: (*B, T, nv) torques of each step (T steps), or a callable
-            ``tau(k, q_k, qd_k) -> (*B, nv)`` (a controller), which needs ``n_steps``.
+            ``tau(k, q_k, qd_k) -> (*B, nv)`` (a controller), which needs ``n_steps``;
+            :class:`Rollout` keeps the tensors it returns, so it should return a new tensor
+            at each step rather than refill one buffer.
         dt: time step, a positive finite number, or a 0-d tensor of the model's dtype (e.g.
             one that requires grad; its value is checked only inside ``check_finite()``:
             reading it would synchronise).
         n_steps: number of steps (an int >= 0); must equal T if given with a tensor ``tau``.
         gravity: as :func:`forward_dynamics`.
         f_ext: local link wrenches as :func:`forward_dynamics`: a tensor (*B, L, 6), the same
-            at every step, or a callable ``f_ext(k, q_k, qd_k) -> (*B, L, 6)`` (wrenches that
-            change with time or state, e.g. a contact or damping model; its outputs are
-            checked at each step and differentiated like the rest), or None.
+            at every step, or a callable ``f_ext(k, q_k, qd_k) -> (*B, L, 6) or None``
+            (wrenches that change with time or state, e.g. a contact or damping model, or
+            ``lambda k, q, qd: F[k]`` for a (T, L, 6) tensor F of per-step wrenches; None
+            at a step applies none; its outputs are checked at each step and
+            differentiated like the rest), or None.
 
     Returns:
-        :class:`Rollout` with the T+1 states, the T accelerations and the T torques.
+        :class:`Rollout` with the T+1 states, the T accelerations and the T torques, all
+        with the batch shape of the state, the torques, the loads and the model's
+        parameters (also when T = 0).
     """
     q, qd, _, batch = as_state(model, q0, qd0, names=("q0", "qd0", "qdd"))
     dt = _check_dt(model, dt)
     check_flag("analytical_grad", analytical_grad)
     torque, steps, batch = _step_torques(model, tau, n_steps, batch)
-    # checked before the steps, which may be none
+    # checked before the steps, which may be none; batch: the state's, tau's and the loads'
     if callable(f_ext):
-        check_loads(model, gravity, None, batch)
+        batch = check_loads(model, gravity, None, batch)[2]
 
         def wrench(k, q, qd):
             return check_f_ext(model, f_ext(k, q, qd), torch.broadcast_shapes(
                 batch, q.shape[:-1], qd.shape[:-1]), "f_ext(k, q, qd)")
     else:
-        check_loads(model, gravity, f_ext, batch)
+        batch = check_loads(model, gravity, f_ext, batch)[2]
 
         def wrench(k, q, qd):
             return f_ext
@@ -562,7 +568,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         qds.append(qd)
         qdds.append(qdd)
         taus.append(tau_k)
-    batch = torch.broadcast_shapes(*(x.shape[:-1] for x in qs + qds + qdds + taus))
+    batch = torch.broadcast_shapes(batch, *(x.shape[:-1] for x in qs + qds + qdds + taus))
 
     def stack(xs):
         if not xs:
