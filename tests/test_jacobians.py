@@ -22,6 +22,8 @@ from torch.func import jacfwd
 
 from torchcmtm import (
     JointType,
+    classical_acceleration,
+    classical_acceleration_jacobian,
     composite_blocks,
     forward_kinematics,
     frame_motion,
@@ -34,6 +36,7 @@ from torchcmtm import (
     torque_vjp,
     velocity_from_qdot,
 )
+from torchcmtm.kinematics import kinematics
 from torchcmtm.spatial import A_matrix, motion_cross, so3_exp, so3_log
 
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated")
@@ -613,6 +616,42 @@ def test_frame_motion_jacobian_equals_jacfwd_in_both_coordinates(name):
     for got, want in zip(frame_motion_jacobian(model, names, q, qd, qdd, coords="q"),
                          q_reference(model, fn, q, qdot, qddot)):
         close(got, want, 1e-12)
+
+
+@pytest.mark.parametrize("gravity", [None, GRAVITY], ids=["kinematic", "gravity"])
+def test_classical_acceleration_jacobian_equals_jacfwd(gravity):
+    """d [a + w x u; wd] of frames against jacfwd of classical_acceleration(frame_motion)
+    under group perturbations and in q coordinates, without and with gravity (then of the
+    accelerometer reading), on solo12's feet and base."""
+    model, names = rb.torch_model("solo12"), ["FL_FOOT", "HR_FOOT", "base_link"]
+    q, qdot, qddot = rb.random_state(model, 72)
+    qd, qdd = body_rates(model, q, qdot, qddot)
+    base_acc = None if gravity is None else torch.cat((-torch.tensor(gravity, dtype=F64),
+                                                        torch.zeros(3, dtype=F64)))
+
+    def fn(q, qd, qdd):
+        kin = kinematics(model, q, qd, qdd, base_acc)
+        fm = frame_motion(model, kin, names)
+        return classical_acceleration(fm.v, fm.vd)
+
+    v = frame_motion(model, forward_kinematics(model, q, qd, qdd), names).v
+    for coords, ref in (("tangent", tangent_reference(model, fn, q, qd, qdd)),
+                        ("q", q_reference(model, fn, q, qdot, qddot))):
+        jac = frame_motion_jacobian(model, names, q, qd, qdd, coords=coords, gravity=gravity)
+        for got, want in zip(classical_acceleration_jacobian(v, jac), ref):
+            assert got.shape == (3, 6, model.nv)
+            close(got, want, 1e-12)
+    batch = rb.random_state(model, 73, batch=(2,))
+    vb = frame_motion(model, forward_kinematics(model, *batch), names).v
+    Jb = classical_acceleration_jacobian(vb, frame_motion_jacobian(model, names, *batch))
+    one = classical_acceleration_jacobian(vb[1], frame_motion_jacobian(
+        model, names, *(x[1] for x in batch)))
+    for a, b in zip(Jb, one):
+        close(a[1], b, 1e-15)
+    with pytest.raises(TypeError, match="jac must be the Jacobian of frame_motion_jacobian"):
+        classical_acceleration_jacobian(vb, link_force_jacobian(model, *batch))
+    with pytest.raises(ValueError, match="v has batch shape"):
+        classical_acceleration_jacobian(vb[:, :2], frame_motion_jacobian(model, names, *batch))
 
 
 def test_frame_jacobian_matches_pinocchio_and_frames_on_the_world_are_zero():

@@ -15,6 +15,7 @@ from .dynamics import Dynamics, inverse_dynamics
 from .jacobians import (
     CoordinateJet,
     Jacobian,
+    classical_acceleration_jacobian,
     composite_blocks,
     coordinate_jet,
     frame_motion_jacobian,
@@ -78,6 +79,7 @@ __all__ = [
     "CoordinateJet",
     "link_motion_jacobian",
     "frame_motion_jacobian",
+    "classical_acceleration_jacobian",
     "link_force_jacobian",
     "joint_wrench_jacobian",
     "torque_jacobian",

@@ -421,7 +421,8 @@ def classical_acceleration(v: Tensor, vd: Tensor) -> Tensor:
     ``getFrameClassicalAcceleration(..., LOCAL)``; ``R @`` its first half is ``p''`` in the
     world.  With the kinematics of :func:`~torchcmtm.inverse_dynamics`, whose ``vd``
     includes the base acceleration ``[-g; 0]``, the first half is ``R^T (p'' - g)``, what an
-    accelerometer at the frame reads.
+    accelerometer at the frame reads.  Its Jacobian:
+    :func:`~torchcmtm.jacobians.classical_acceleration_jacobian`.
     """
     check_floating("v", v, "(*, 6)", 6)
     check_floating("vd", vd, "(*, 6)", 6)
