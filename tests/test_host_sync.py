@@ -101,8 +101,7 @@ def _cases(m):
         "link_motion_jacobian": lambda: tc.link_motion_jacobian(m, q, qd, qdd, links=[1, 4]),
         "frame_motion_jacobian": lambda: tc.frame_motion_jacobian(m, frames, q, qd, qdd),
         "classical_acceleration_jacobian": lambda: tc.classical_acceleration_jacobian(
-            tc.frame_motion(m, tc.forward_kinematics(m, q, qd, qdd), frames).v,
-            tc.frame_motion_jacobian(m, frames, q, qd, qdd)),
+            m, frames, q, qd, qdd, coords="q", gravity=(0.0, 0.0, -9.81)),
         "link_force_jacobian": lambda: tc.link_force_jacobian(m, q, qd, qdd),
         "torque_vjp": lambda: tc.torque_vjp(m, q, qd, qdd, tau),
         "coordinate_jet": lambda: tc.coordinate_jet(m, q, qd, qdd),

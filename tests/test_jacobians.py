@@ -619,39 +619,56 @@ def test_frame_motion_jacobian_equals_jacfwd_in_both_coordinates(name):
 
 
 @pytest.mark.parametrize("gravity", [None, GRAVITY], ids=["kinematic", "gravity"])
-def test_classical_acceleration_jacobian_equals_jacfwd(gravity):
+@pytest.mark.parametrize("name", ["solo12", "branched_mixed", "floating_branched"])
+def test_classical_acceleration_jacobian_equals_jacfwd(name, gravity):
     """d [a + w x u; wd] of frames against jacfwd of classical_acceleration(frame_motion)
     under group perturbations and in q coordinates, without and with gravity (then of the
-    accelerometer reading), on solo12's feet and base."""
-    model, names = rb.torch_model("solo12"), ["FL_FOOT", "HR_FOOT", "base_link"]
+    accelerometer reading): solo12's feet and base; trees with spherical joints, a free
+    root, offset frames, every link, and frames on the world (zero)."""
+    if name == "solo12":
+        model, names = rb.torch_model("solo12"), ["FL_FOOT", "HR_FOOT", "base_link"]
+    else:
+        model = rb.tree(name, seed=3)[0]
+        names = list(model.frames)
+    if name == "branched_mixed":
+        assert any(model.frames[n].link < 0 for n in names)          # the fixed root
     q, qdot, qddot = rb.random_state(model, 72)
     qd, qdd = body_rates(model, q, qdot, qddot)
     base_acc = None if gravity is None else torch.cat((-torch.tensor(gravity, dtype=F64),
                                                         torch.zeros(3, dtype=F64)))
 
     def fn(q, qd, qdd):
-        kin = kinematics(model, q, qd, qdd, base_acc)
-        fm = frame_motion(model, kin, names)
+        fm = frame_motion(model, kinematics(model, q, qd, qdd, base_acc), names)
         return classical_acceleration(fm.v, fm.vd)
 
-    v = frame_motion(model, forward_kinematics(model, q, qd, qdd), names).v
     for coords, ref in (("tangent", tangent_reference(model, fn, q, qd, qdd)),
                         ("q", q_reference(model, fn, q, qdot, qddot))):
-        jac = frame_motion_jacobian(model, names, q, qd, qdd, coords=coords, gravity=gravity)
-        for got, want in zip(classical_acceleration_jacobian(v, jac), ref):
-            assert got.shape == (3, 6, model.nv)
+        jac = classical_acceleration_jacobian(model, names, q, qd, qdd, coords, gravity)
+        for got, want in zip(jac, ref):
+            assert got.shape == (len(names), 6, model.nv)
             close(got, want, 1e-12)
-    batch = rb.random_state(model, 73, batch=(2,))
-    vb = frame_motion(model, forward_kinematics(model, *batch), names).v
-    Jb = classical_acceleration_jacobian(vb, frame_motion_jacobian(model, names, *batch))
-    one = classical_acceleration_jacobian(vb[1], frame_motion_jacobian(
-        model, names, *(x[1] for x in batch)))
+    world = [i for i, n in enumerate(names) if model.frames[n].link < 0]
+    assert all(not x[world].any() for x in jac)
+
+
+def test_classical_acceleration_jacobian_batches():
+    """A batch of states, and a gravity batch on one state (the twists then have a smaller
+    batch than the Jacobian): each entry as computed alone."""
+    model, names = rb.torch_model("solo12"), ["FL_FOOT", "base_link"]
+    q, qd, qdd = rb.random_state(model, 73, batch=(2,))
+    Jb = classical_acceleration_jacobian(model, names, q, qd, qdd)
+    one = classical_acceleration_jacobian(model, names, q[1], qd[1], qdd[1])
     for a, b in zip(Jb, one):
+        assert a.shape == (2, 2, 6, model.nv)
         close(a[1], b, 1e-15)
-    with pytest.raises(TypeError, match="jac must be the Jacobian of frame_motion_jacobian"):
-        classical_acceleration_jacobian(vb, link_force_jacobian(model, *batch))
-    with pytest.raises(ValueError, match="v has batch shape"):
-        classical_acceleration_jacobian(vb[:, :2], frame_motion_jacobian(model, names, *batch))
+    g = torch.tensor([[0.0, 0.0, -9.81], [0.5, 0.0, -9.0]], dtype=F64)
+    Jg = classical_acceleration_jacobian(model, names, q[0], qd[0], qdd[0], gravity=g)
+    alone = classical_acceleration_jacobian(model, names, q[0], qd[0], qdd[0], gravity=g[1])
+    for a, b in zip(Jg, alone):
+        assert a.shape == (2, 2, 6, model.nv)
+        close(a[1], b, 1e-15)
+    with pytest.raises(KeyError, match="unknown frame names"):
+        classical_acceleration_jacobian(model, ["nope"], q)
 
 
 def test_frame_jacobian_matches_pinocchio_and_frames_on_the_world_are_zero():

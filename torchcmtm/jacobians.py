@@ -52,14 +52,7 @@ from ._batching import (
     in_chunks,
     under_func_transform,
 )
-from ._checks import (
-    as_state,
-    as_vector,
-    check_broadcast,
-    check_floating,
-    constant_tensor,
-    index_list,
-)
+from ._checks import as_state, as_vector, check_broadcast, constant_tensor, index_list
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_loads
 from .kinematics import (
@@ -67,6 +60,8 @@ from .kinematics import (
     WorldMotion,
     ancestor_sum,
     check_kinematics,
+    forward_kinematics,
+    frame_motion,
     frame_placements,
     subtree_sum,
     world_motion,
@@ -716,39 +711,38 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     return Jacobian(*(to_frames(x) for x in J))
 
 
-def classical_acceleration_jacobian(v: Tensor, jac: Jacobian) -> Jacobian:
-    """Jacobian of :func:`~torchcmtm.classical_acceleration` from a motion Jacobian.
+def classical_acceleration_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
+                                    qd: Tensor | None = None, qdd: Tensor | None = None,
+                                    coords: str = "tangent", gravity=None) -> Jacobian:
+    """Jacobian of named frames' classical acceleration ``a_c = [a + w x u; wd]``.
 
-    ``a_c = [a + w x u; wd]`` is a function of the frame's twist ``v = [u; w]`` and
-    acceleration ``vd = [a; wd]``, so
+    ``a_c`` (:func:`~torchcmtm.classical_acceleration`) is a function of the frame's twist
+    ``v = [u; w]`` and acceleration ``vd = [a; wd]``, so by the product rule
 
         d a_c = [ d a + [w x] du - [u x] dw ;  d wd ]
 
-    with ``dv``, ``dvd`` rows 6-11 and 12-17 of :func:`frame_motion_jacobian` (or of
-    :func:`link_motion_jacobian` for links), in either coordinates, with the gravity they
-    were computed with (with gravity, ``a_c`` is what an accelerometer reads).
+    with ``dv``, ``dvd`` the rows 6-11 and 12-17 of :func:`frame_motion_jacobian` (eqs. 10,
+    46, 48 on top of 51-59) and ``v`` the frames' twists at the same state.  Equals
+    ``jacfwd`` of ``classical_acceleration(*frame_motion(model, kin, frames)[2:])`` (kin:
+    the kinematics with the base acceleration of ``gravity``) in either coordinates; with
+    gravity the first half is the derivative of an accelerometer's reading ``R^T (p'' -
+    g)``.  Frames on the world do not move: zero.
 
     Args:
-        v: (*B, F, 6) the frames' local twists at the same state (``FrameMotion.v``).
-        jac: the frames' motion :class:`Jacobian`, each field (*B, F, 18, nv).
+        frames: a frame name or a sequence of them (every link is a frame too).
+        q, qd, qdd, coords, gravity: as :func:`link_motion_jacobian`.
 
     Returns:
-        :class:`Jacobian`, each field ``(*B, F, 6, nv)``.
+        :class:`Jacobian`, each field ``(*B, n_frames, 6, nv)``.
     """
-    if not isinstance(jac, Jacobian) or any(
-            not isinstance(x, Tensor) or x.ndim < 3 or x.shape[-2] != 18 for x in jac):
-        raise TypeError("jac must be the Jacobian of frame_motion_jacobian or "
-                        "link_motion_jacobian (fields (*B, F, 18, nv))")
-    check_floating("v", v, "(*B, F, 6)", 6)
-    if v.ndim < 2 or v.dtype != jac.dq.dtype or v.device != jac.dq.device:
-        raise ValueError(f"v must be the frames' twists (*B, F, 6) in the Jacobian's dtype "
-                         f"and device, got shape {tuple(v.shape)}, {v.dtype} on {v.device}")
-    check_broadcast("v", v.shape[:-1], jac.dq.shape[:-2])
-    Wu, Ww = skew(v[..., :3]), skew(v[..., 3:])                     # [u x], [w x] (*B, F, 3, 3)
+    jac = frame_motion_jacobian(model, frames, q, qd, qdd, coords, gravity)
+    v = frame_motion(model, forward_kinematics(model, q, qd, qdd), frames).v  # (*B, F, 6)
+    Wu, Ww = skew(v[..., :3]), skew(v[..., 3:])                     # [u x], [w x]
 
     def classical(x: Tensor) -> Tensor:
         du, dw, da, dwd = x[..., 6:9, :], x[..., 9:12, :], x[..., 12:15, :], x[..., 15:, :]
-        return torch.cat((da + Ww @ du - Wu @ dw, dwd), dim=-2)
+        lin = da + Ww @ du - Wu @ dw
+        return torch.cat((lin, dwd.expand(lin.shape)), dim=-2)
 
     return Jacobian(*(classical(x) for x in jac))
 

@@ -422,7 +422,7 @@ def classical_acceleration(v: Tensor, vd: Tensor) -> Tensor:
     world.  With the kinematics of :func:`~torchcmtm.inverse_dynamics`, whose ``vd``
     includes the base acceleration ``[-g; 0]``, the first half is ``R^T (p'' - g)``, what an
     accelerometer at the frame reads.  Its Jacobian:
-    :func:`~torchcmtm.jacobians.classical_acceleration_jacobian`.
+    :func:`~torchcmtm.classical_acceleration_jacobian` (of named frames).
     """
     check_floating("v", v, "(*, 6)", 6)
     check_floating("vd", vd, "(*, 6)", 6)
