@@ -60,8 +60,6 @@ from .kinematics import (
     WorldMotion,
     ancestor_sum,
     check_kinematics,
-    forward_kinematics,
-    frame_motion,
     frame_placements,
     subtree_sum,
     world_motion,
@@ -662,15 +660,23 @@ def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     Returns:
         :class:`Jacobian`, each field ``(*B, n_links, 18, nv)``.
     """
+    return _link_motion(model, q, qd, qdd, coords, links, gravity)[0]
+
+
+def _link_motion(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, coords: str,
+                 links, gravity) -> tuple[Jacobian, Tensor]:
+    """:func:`link_motion_jacobian` and the selected links' local twists ``v (*B, n, 6)``,
+    which its variations use."""
     _check_coords(coords)
     wm, (q, qd, qdd), _ = _world_motion_of(model, q, qd, qdd, gravity, None)
     sel = _link_selection(model, links)
     C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
     R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
-    dx = local_variation(R, p, A_inv_vec(R, p, wm.nu[..., sel, :]), C)
+    v = A_inv_vec(R, p, wm.nu[..., sel, :])
+    dx = local_variation(R, p, v, C)
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
     jac = _split(_masked(mask, dx))
-    return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
+    return (_to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac), v
 
 
 def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
@@ -694,10 +700,15 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     Returns:
         :class:`Jacobian`, each field ``(*B, n_frames, 18, nv)``.
     """
-    _check_coords(coords)
+    return _frame_motion(model, frames, q, qd, qdd, coords, gravity)[0]
+
+
+def _frame_motion(model: Model, frames: Sequence[str] | str, q: Tensor, qd: Tensor | None,
+                  qdd: Tensor | None, coords: str, gravity) -> tuple[Jacobian, Tensor]:
+    """:func:`frame_motion_jacobian` and the frames' local twists ``v (*B, F, 6)``."""
     Rf, pf, frame_links = frame_placements(model, frames)
     links = sorted({k for k in frame_links if k >= 0}) or [0]       # [0]: all on the world
-    J = link_motion_jacobian(model, q, qd, qdd, coords, links, gravity)
+    J, v_links = _link_motion(model, q, qd, qdd, coords, links, gravity)
     rows = constant_tensor([links.index(k) if k >= 0 else 0 for k in frame_links],
                            torch.long, model.device)
     on_world = constant_tensor([k < 0 for k in frame_links], torch.bool, model.device)
@@ -708,7 +719,8 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
         y = apply_A_inv(Rf[:, None], pf[:, None], blocks)
         return torch.where(on_world[:, None, None, None], zero, y).flatten(-3, -2)
 
-    return Jacobian(*(to_frames(x) for x in J))
+    v = A_inv_vec(Rf, pf, v_links.index_select(-2, rows))
+    return Jacobian(*(to_frames(x) for x in J)), torch.where(on_world[:, None], zero, v)
 
 
 def classical_acceleration_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
@@ -735,8 +747,7 @@ def classical_acceleration_jacobian(model: Model, frames: Sequence[str] | str, q
     Returns:
         :class:`Jacobian`, each field ``(*B, n_frames, 6, nv)``.
     """
-    jac = frame_motion_jacobian(model, frames, q, qd, qdd, coords, gravity)
-    v = frame_motion(model, forward_kinematics(model, q, qd, qdd), frames).v  # (*B, F, 6)
+    jac, v = _frame_motion(model, frames, q, qd, qdd, coords, gravity)   # v (*B, F, 6)
     Wu, Ww = skew(v[..., :3]), skew(v[..., 3:])                     # [u x], [w x]
 
     def classical(x: Tensor) -> Tensor:

@@ -478,16 +478,12 @@ class Rollout(NamedTuple):
 def _step_torques(model: Model, tau, n_steps, batch: torch.Size
                   ) -> tuple[Callable[[int, Tensor, Tensor], Tensor], int, torch.Size]:
     """``tau`` of :func:`rollout` checked: the torques of step k as a function of
-    ``(k, q_k, qd_k)``, the number of steps, and the batch shape of the state and the
-    torques (a callable's outputs are checked at each step)."""
+    ``(k, q_k, qd_k)`` (a callable as given: :func:`rollout` checks its outputs), the number
+    of steps, and the batch shape of the state and the torques."""
     if callable(tau):
         if n_steps is None:
             raise ValueError("rollout: n_steps is required when tau is a callable")
-
-        def torque(k, q, qd):
-            return _as_tau(model, tau(k, q, qd), torch.broadcast_shapes(
-                batch, q.shape[:-1], qd.shape[:-1]), "tau(k, q, qd)")
-        return torque, _check_steps(n_steps), batch
+        return tau, _check_steps(n_steps), batch
     if not isinstance(tau, Tensor):
         raise TypeError(f"tau must be a tensor of shape (*B, T, {model.nv}) or a callable "
                         f"tau(k, q, qd), got {type(tau).__name__}")
@@ -545,18 +541,18 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
     dt = _check_dt(model, dt)
     check_flag("analytical_grad", analytical_grad)
     torque, steps, batch = _step_torques(model, tau, n_steps, batch)
-    # checked before the steps, which may be none; batch: the state's, tau's and the loads'
-    if callable(f_ext):
-        batch = check_loads(model, gravity, None, batch)[2]
+    # checked before the steps, which may be none: the state's, tau's and the loads' batch
+    inputs = check_loads(model, gravity, None if callable(f_ext) else f_ext, batch)[2]
 
-        def wrench(k, q, qd):
-            return check_f_ext(model, f_ext(k, q, qd), torch.broadcast_shapes(
-                batch, q.shape[:-1], qd.shape[:-1]), "f_ext(k, q, qd)")
-    else:
-        batch = check_loads(model, gravity, f_ext, batch)[2]
+    def checked(fn, check, name: str):
+        """A callable's outputs at each step, checked against the batch of every input."""
+        return lambda k, q, qd: check(model, fn(k, q, qd), torch.broadcast_shapes(
+            inputs, q.shape[:-1], qd.shape[:-1]), name)
 
-        def wrench(k, q, qd):
-            return f_ext
+    if callable(tau):
+        torque = checked(tau, _as_tau, "tau(k, q, qd)")
+    wrench = checked(f_ext, check_f_ext, "f_ext(k, q, qd)") if callable(f_ext) else (
+        lambda k, q, qd: f_ext)
     qs, qds, qdds, taus = [q], [qd], [], []
     for k in range(steps):
         tau_k = torque(k, q, qd)
@@ -568,7 +564,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         qds.append(qd)
         qdds.append(qdd)
         taus.append(tau_k)
-    batch = torch.broadcast_shapes(batch, *(x.shape[:-1] for x in qs + qds + qdds + taus))
+    batch = torch.broadcast_shapes(inputs, *(x.shape[:-1] for x in qs + qds + qdds + taus))
 
     def stack(xs):
         if not xs:
