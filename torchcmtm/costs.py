@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Union
 
 import torch
 from torch import Tensor
@@ -33,9 +32,9 @@ __all__ = [
     "nonadjacent_pairs",
 ]
 
-Bound = Union[Tensor, float, None]
-Weight = Union[Tensor, float]
-Pairs = Union[Tensor, Sequence[Sequence[int]]]
+Bound = Tensor | float | None
+Weight = Tensor | float
+Pairs = Tensor | Sequence[Sequence[int]]
 
 
 def _check_floating(name: str, x: object, min_ndim: int = 0) -> Tensor:

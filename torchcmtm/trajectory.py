@@ -22,7 +22,7 @@ import reprlib
 from collections.abc import Sequence
 from fractions import Fraction
 from functools import cache
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from ._checks import as_real, check_int
 
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
-ArrayLike = Union[Tensor, np.ndarray, Sequence[float], float]
+ArrayLike = Tensor | np.ndarray | Sequence[float] | float
 Constraint = tuple[float, int, ArrayLike]
 _Mats = tuple[Tensor, Tensor, Tensor]
 
