@@ -11,7 +11,7 @@ from .centroidal import (
     centroidal_momentum_matrix,
     com_jacobian,
 )
-from .dynamics import Dynamics, inverse_dynamics
+from .dynamics import Dynamics, inverse_dynamics, kinetic_energy, potential_energy
 from .jacobians import (
     CoordinateJet,
     Jacobian,
@@ -75,6 +75,8 @@ __all__ = [
     "FrameMotion",
     "inverse_dynamics",
     "Dynamics",
+    "kinetic_energy",
+    "potential_energy",
     "Jacobian",
     "CoordinateJet",
     "link_motion_jacobian",

@@ -133,5 +133,41 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
     return Dynamics(tau, f_joint, f_link, kin)
 
 
-__all__ = ["Dynamics", "inverse_dynamics", "link_forces", "joint_forces", "world_inertias",
-           "check_loads", "GRAVITY"]
+def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
+    """Kinetic energy ``T = 1/2 sum_k v_k^T M_k v_k = 1/2 psi^T H(q) psi`` (*B,).
+
+    ``v_k`` is the local twist of link k (eqs. 40-48) and ``M_k`` its spatial inertia
+    (eq. 11); q (*B, nq) and qd (*B, nv) as in :func:`~torchcmtm.forward_kinematics`.
+    Equals Pinocchio's ``computeKineticEnergy``; differentiable by autograd in every input
+    and in the model's inertial parameters.
+    """
+    if qd is None:
+        raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
+    q, qd, _, _ = as_state(model, q, qd)
+    v = kinematics(model, q, qd, None, None).v
+    m, h, Ibar = model.inertia_params()
+    return 0.5 * (v * inertia_apply(m, h, Ibar, v)).sum((-2, -1))
+
+
+def potential_energy(model: Model, q: Tensor, gravity=GRAVITY) -> Tensor:
+    """Gravitational potential energy ``U = -sum_k m_k g . c_k`` (*B,), zero at the world
+    origin.
+
+    ``c_k = p_k + R_k com_k`` is the world centre of mass of link k; q (*B, nq); gravity
+    (3,) or (*B, 3) world gravity (None: U = 0).  Equals Pinocchio's
+    ``computePotentialEnergy`` with ``model.gravity.linear = g``.  Its gradient in the
+    tangent coordinates is the gravity torque: ``dU/dtheta = inverse_dynamics(model, q,
+    gravity=gravity).tau`` at zero velocity and acceleration.
+    """
+    q, _, _, batch = as_state(model, q)
+    base_acc = base_acceleration(model, gravity, batch)
+    kin = kinematics(model, q, None, None, None)
+    if base_acc is None:
+        return torch.zeros(torch.broadcast_shapes(batch, kin.p.shape[:-2]),
+                           dtype=model.dtype, device=model.device)
+    c = kin.p + (kin.R @ model.com[..., None])[..., 0]                    # (*B, L, 3)
+    return (model.mass * (c @ base_acc[..., :3, None])[..., 0]).sum(-1)  # -g = base_acc[:3]
+
+
+__all__ = ["Dynamics", "inverse_dynamics", "kinetic_energy", "potential_energy", "link_forces",
+           "joint_forces", "world_inertias", "check_loads", "GRAVITY"]
