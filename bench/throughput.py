@@ -6,8 +6,8 @@ ones) this times, per sample, at several batch sizes and dtypes:
 * ``analytical``: ``torchcmtm.torque_jacobian(model, q, qd, qdd)`` (tangent coordinates, all
   three blocks ``dtau/dq``, ``dtau/dqd``, ``dtau/dqdd``), eager;
 * ``compiled``: ``torch.compile`` of ``torque_jacobian(..., chunk_size=None)`` called on
-  chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library's own CPU
-  chunking is a Python loop that dynamo would unroll.  Each chunk size of
+  chunks of samples in a Python loop on CPUs (whole batch on GPUs): the library chunks
+  nothing while dynamo traces, so the chunks are the benchmark's.  Each chunk size of
   ``--compile-chunk`` (default 1024 and 4096) is compiled and timed, one row each, and the
   summary takes the fastest per robot.  On CPUs inductor gets
   ``torchcmtm.compile_options("cpu")`` (``cpp.simdlen`` 128, fused multiply-adds).  Only with
@@ -239,7 +239,7 @@ def make_callable(method: str, model, pm, q, qd, qdd, compiled_cache: dict,
         return functools.partial(torchcmtm.torque_jacobian, model, q, qd, qdd)
     if method == "id_torchcmtm":
         return functools.partial(torchcmtm.inverse_dynamics, model, q, qd, qdd)
-    if method in COMPILED:                            # per chunk: dynamo would unroll a loop
+    if method in COMPILED:                            # timed on chunks of the batch
         fn = compiled_cache.setdefault((id(model), method), torch.compile(
             lambda q, qd, qdd: tuple(torchcmtm.torque_jacobian(model, q, qd, qdd,
                                                                chunk_size=None)),

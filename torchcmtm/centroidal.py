@@ -175,7 +175,8 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
 
 def centroidal_momentum(model: Model, q: Tensor, qd: Tensor | None = None,
                         qdd: Tensor | None = None) -> Centroidal:
-    """Total mass, CoM, centroidal momentum, its rate and the centroidal momentum matrix.
+    """Total mass, CoM, centroidal momentum, its rate and the centroidal momentum matrix,
+    world axes, ``[linear; angular]``.
 
     Args:
         model: the kinematic tree (positive total mass: with a zero total mass the results
@@ -191,7 +192,8 @@ def centroidal_momentum(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 def centroidal_momentum_matrix(model: Model, q: Tensor) -> Tensor:
-    """Centroidal momentum matrix ``A_G(q)`` (*B, 6, nv): ``h_G = A_G psi`` (``ccrba``)."""
+    """Centroidal momentum matrix ``A_G(q)`` (*B, 6, nv), world axes: ``h_G = A_G psi``
+    (``ccrba``)."""
     return centroidal_momentum(model, q).A
 
 
@@ -206,7 +208,8 @@ def center_of_mass(model: Model, q: Tensor) -> Tensor:
 
 
 def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:
-    """Jacobian of the centre of mass (*B, 3, nv): ``A_G[:3] / m`` (``jacobianCenterOfMass``).
+    """Jacobian of the world centre of mass (*B, 3, nv): ``A_G[:3] / m``
+    (``jacobianCenterOfMass``).
 
     ``coords="tangent"``: w.r.t. d theta (Pinocchio's); ``"q"``: w.r.t. the coordinates q.
     """
@@ -224,7 +227,7 @@ def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:
 def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
                            qdd: Tensor | None = None, coords: str = "tangent"
                            ) -> CentroidalDerivatives:
-    """Analytical Jacobians of ``h_G(q, psi)`` and ``hdot_G(q, psi, psidot)``.
+    """Analytical Jacobians of ``h_G(q, psi)`` and ``hdot_G(q, psi, psidot)``, world axes.
 
     The formulas are in the module doc.  They are the exact derivatives of
     :func:`centroidal_momentum`'s ``h`` and ``hdot`` (including the motion of the CoM

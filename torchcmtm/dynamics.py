@@ -134,7 +134,8 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
-    """Kinetic energy ``T = 1/2 sum_k v_k^T M_k v_k = 1/2 psi^T H(q) psi`` (*B,).
+    """Kinetic energy ``T = 1/2 sum_k v_k^T M_k v_k = 1/2 psi^T M(q) psi`` (*B,), ``M(q)`` the
+    joint-space inertia of :func:`~torchcmtm.mass_matrix`.
 
     ``v_k`` is the local twist of link k (eqs. 40-48) and ``M_k`` its spatial inertia
     (eq. 11); q (*B, nq) and qd (*B, nv) as in :func:`~torchcmtm.forward_kinematics`.

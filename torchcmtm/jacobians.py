@@ -10,7 +10,7 @@ of docs/equations.md sec. 6 (:func:`coordinate_jet`).
 
 How the pair blocks are formed
 ------------------------------
-The link Jacobian block of eq. (57), ``J_(j,k) = S_j^{-1} X_k^j S_k^{p(k)} G_k`` for
+The link Jacobian block of eqs. (57, 59), ``J_(j,k) = S_j^{-1} X_k^j S_k^{p(k)} G_k`` for
 ``k in P^(j)``, factorises with ``X_k^j = X_j^{-1} X_k`` (eq. 40) into a column part that
 depends on joint k only and a row part that depends on link j only:
 
@@ -25,7 +25,7 @@ each pair block to a 9-term inner product: with world-frame ``M^w = A^{-T} M A^{
 
     L_(j,k) = A_j^T (G^w_j rho2_k + 2 M^w_j rho3_k)              (eq. 64)
     N_(j,k) = A_j^T (G^^w_j rho2_k + 2 M^^w_j rho3_k),  k in P^(j)  (eq. 78, first case)
-    N_(j,k) = A_j^T Psi_k,                              k in C(j)   (eq. 78, second case)
+    N_(j,k) = A_j^T Psi_k,                              k in Desc(j) (eq. 78, second case)
 
 with ``Psi_k = A_k^{-T} (H^_k J_(k,k) - [f_k^{p(k)} .] T G_k)``; the left (linear) half of
 ``G^w`` is zero (:func:`_link_quantities`), so only the angular half of ``rho2`` enters.
@@ -689,9 +689,10 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     0)``: its twist and acceleration are ``A_f^{-1}`` of the link's (eqs. 46, 48 with no
     joint motion) and so is its pose tangent (``A_f^{-1} [d alpha_l .] A_f = [(A_f^{-1}
     d alpha_l) .]``, eq. 10), so each 6-row block of the frame's Jacobian is ``A_f^{-1}``
-    times that of :func:`link_motion_jacobian`.  The pose block is Pinocchio's
-    ``computeFrameJacobian(..., LOCAL)``.  Frames on the world (a fixed root's merged links)
-    do not move: zero.
+    times that of :func:`link_motion_jacobian`.  Equals ``jacfwd`` of ``[log(A_f^{-1}
+    A_f(q + dq)); v_f; vd_f]`` of :func:`~torchcmtm.frame_motion` w.r.t. the joint
+    variations.  The pose block is Pinocchio's ``computeFrameJacobian(..., LOCAL)``.  Frames
+    on the world (a fixed root's merged links) do not move: zero.
 
     Args:
         frames: a frame name or a sequence of them.
@@ -872,7 +873,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     ``coords="q"`` ``dtau/dqddot`` is ``M J`` (the ``J`` of :func:`coordinate_jet`, the
     identity on revolute and prismatic DoFs).
     Row r (link j) against column c (link k): ``a_r^T (G^_j rho2_c + 2 M^_j rho3_c)`` if
-    ``k in P^(j)`` and ``a_r^T Psi_c`` if ``k in C(j)``, with the world axis ``a_r = A_j K_r``.
+    ``k in P^(j)`` and ``a_r^T Psi_c`` if ``k in Desc(j)``, with the world axis ``a_r = A_j K_r``.
 
     Args:
         model, q, qd, qdd, gravity, f_ext: as :func:`~torchcmtm.inverse_dynamics`.
@@ -884,7 +885,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
             torque rows are wanted, one or a sequence; only
             their DoF rows are returned, ``(*B, n_rows, nv)``, each in O(N).
         chunk_size: samples per chunk of the flattened batch; -1 picks a cache-friendly size
-            on CPU (no chunking on GPUs), None disables chunking.
+            on CPU (no chunking on GPUs or under ``torch.compile``), None disables chunking.
     """
     _check_coords(coords)
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
@@ -961,8 +962,9 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
                chunk_size: int | None = -1) -> Jacobian:
     """``grad^T d tau / d(q, qd, qdd)`` in O(N) per sample, without forming the Jacobian.
 
-    Equals ``grad[..., None, :] @ torque_jacobian(...)`` for each block (and so the
-    ``torch.func.vjp`` of inverse dynamics w.r.t. the joint variations).  The pair factors
+    The torque Jacobian of eqs. 39, 78 weighted by ``grad``: equals ``grad[..., None, :] @
+    torque_jacobian(...)`` for each block (and so the ``torch.func.vjp`` of inverse dynamics
+    w.r.t. the joint variations).  The pair factors
     of :func:`torque_jacobian` collapse under the row weights: with the weighted axes of
     each link ``b_j = sum_{link(r) = j} grad_r a_r``, a column c of link k receives
     ``Lambda_k . C_c + Gamma_k . Psi_c`` with ``Lambda_k = sum_{j in C^(k)} H_j^T b_j`` (a

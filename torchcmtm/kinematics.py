@@ -197,7 +197,7 @@ def centred_positions(p: Tensor) -> Tensor:
 
 def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
-    origin of ``p``: the ``d theta`` column of ``X_k S_k G_k`` (eq. 57) in its first block.
+    origin of ``p``: the ``d theta`` column of ``X_k S_k G_k`` (eqs. 57, 59) in its first block.
     R (*B, L, 3, 3), p (*B, L, 3): the world link poses (positions from any fixed origin,
     :func:`centred_positions`)."""
     return A_vec(model.per_dof(R, -3), model.per_dof(p, -2), model.K_dof)
@@ -390,6 +390,9 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
     ``kin`` is meant to be :func:`forward_kinematics`' (no gravity); with the ``kin`` of
     :func:`~torchcmtm.inverse_dynamics`, whose ``vd`` includes the base acceleration
     ``[-g; 0]``, the frames on links include it too but the frames on the world do not.
+
+    Returns :class:`FrameMotion`: world poses ``R (*B, F, 3, 3)``, ``p (*B, F, 3)`` and local
+    ``v``, ``vd (*B, F, 6)`` for the F frames, in the order given.
     """
     check_kinematics(model, kin)
     Rf, pf, frame_links = frame_placements(model, frames)

@@ -90,8 +90,9 @@ def _link_regressor(v: Tensor, vd: Tensor) -> Tensor:
 def inertial_parameters(model: Model) -> Tensor:
     """The model's inertial parameters ``pi`` (*Bm, 10 L) in regressor order.
 
-    Per link ``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]`` with the inertia tensor about
-    the link origin ``I = I_c + m [c x]^T [c x]`` (Pinocchio's ``toDynamicParameters``).
+    Per link ``[m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz]``, in the link frame: ``c`` the
+    centre of mass and ``I = I_c + m [c x]^T [c x]`` the inertia tensor about the link
+    origin, link axes (Pinocchio's ``toDynamicParameters``).
     """
     check_model(model)
     m, c = model.mass, model.com

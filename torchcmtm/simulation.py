@@ -8,7 +8,7 @@ so the forward dynamics solves ``M psidot = tau - b`` by a batched Cholesky fact
 The joint-space inertia ``M = d tau / d psidot`` is assembled in the CRBA way from the
 world-frame composite inertias ``M^^w_j = sum_{k in C^(j)} A_k^{-T} M_k A_k^{-1}`` (the first
 composite block of eqs. 97-98) and the world joint axes ``a_r = A_j K_r`` (the theta
-column of ``X_j S_j G_j``, eq. 57):
+column of ``X_j S_j G_j``, eqs. 57, 59):
 
     M[r, c] = a_r^T M^^w_{deeper(r, c)} a_c    if one of link(r), link(c) is an ancestor
                                                  of the other (or they are equal), else 0.
@@ -91,9 +91,9 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
 def mass_matrix(model: Model, q: Tensor) -> Tensor:
     """Joint-space inertia matrix ``M(q) = d tau / d qdd`` (*B, nv, nv), symmetric.
 
-    ``M[r, c] = a_r^T M^^w a_c`` with world composite inertias and world joint axes (CRBA);
-    only the link poses are computed.  Equals Pinocchio's ``crba`` (symmetrised) and
-    ``torque_jacobian(...).dqdd``.
+    ``M[r, c] = a_r^T M^^w a_c`` with world composite inertias (the ``M^`` of eqs. 97-98) and
+    world joint axes (CRBA); only the link poses are computed.  Equals Pinocchio's ``crba``
+    (symmetrised) and ``torque_jacobian(...).dqdd``.
     """
     q, _, _, _ = as_state(model, q)
     return mass_matrix_from_kinematics(model, kinematics(model, q, None, None, None))

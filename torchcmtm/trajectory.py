@@ -2,10 +2,10 @@
 
 A trajectory is ``q(t) = sum_i B_i(t) a_i`` with uniform B-spline bases ``B_i`` and control
 points ``a_i`` (paper: "Comprehensive Theory of Differential Kinematics and Dynamics for Motion
-Optimization", eq. (2)).  Because ``q``, ``qd`` and ``qdd`` are linear in the control points,
-the gradient chain of a motion optimiser needs ``dq/da = B0 (kron) I``, ``dqd/da = B1 (kron) I``
-and ``dqdd/da = B2 (kron) I``, i.e. just the basis matrices returned by :func:`bspline_basis`
-(or :meth:`BSplineTrajectory.basis_matrices`).
+Optimization", Sec. II).  Because ``q``, ``qd`` and ``qdd`` are linear in the control points,
+the gradient chain of a motion optimiser (eq. 2) needs ``dq/da = B0 (kron) I``, ``dqd/da =
+B1 (kron) I`` and ``dqdd/da = B2 (kron) I``, i.e. just the basis matrices returned by
+:func:`bspline_basis` (or :meth:`BSplineTrajectory.basis_matrices`).
 
 Knot layout.  For ``n_basis`` bases of degree ``p`` with knot spacing ``h`` the knots are
 ``t0 + (j - p) h`` for ``j = 0 .. n_basis + p``, so basis ``i`` is supported on
