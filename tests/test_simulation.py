@@ -20,9 +20,13 @@ from torchcmtm import (
     centroidal_derivatives,
     centroidal_momentum,
     check_finite,
+    classical_acceleration_jacobian,
     coordinate_jet,
+    frame_motion_jacobian,
     inverse_dynamics,
     joint_torque_regressor,
+    joint_wrench_jacobian,
+    link_force_jacobian,
     torque_jacobian,
     torque_vjp,
     velocity_from_qdot,
@@ -822,16 +826,23 @@ def test_rollout_analytical_grad_uses_the_analytical_backward():
     close(*grads, 1e-12)
 
 
-def test_a_free_base_far_from_the_origin_loses_no_digits():
-    """Translation invariance: with the base 1 km away the joint-space results equal those at
-    the origin and Pinocchio's (local-frame) aba; the world-frame algorithms work about the
-    first link's origin (with the world origin their inertia terms grew with the distance
-    squared: 4e-8 from aba here, and in float32 at 100 m a tenth of the accelerations)."""
-    model, pm = rb.torch_model("solo12"), rb.cached_pin_model("solo12")
-    q, qd, tau = rb.random_state(model, 40, batch=(3,))
-    w = torch.randn(3, model.nv, generator=torch.Generator().manual_seed(41), dtype=F64)
+@pytest.mark.parametrize("dtype, tol", [(F64, 1e-14), (torch.float32, 1e-6)],
+                         ids=["float64", "float32"])
+def test_a_free_base_far_from_the_origin_loses_no_digits(dtype, tol):
+    """Translation invariance: with the base 1 km away the joint-space and local results
+    equal those at the origin, in float32 too, and Pinocchio's (local-frame) aba; the
+    world-frame algorithms start their pose chain at the first link's origin.  (With world
+    positions centred after the chain, float32 forward dynamics of talos_reduced was 2.6e-2
+    off at 1 km and the mass matrix 4.7e-5; about the world origin, 4e-8 from aba in
+    float64 here.)"""
+    pm = rb.cached_pin_model("solo12")
+    model = rb.torch_model("solo12").to(dtype)
+    q, qd, tau = rb.random_state(model, 40, batch=(3,), dtype=dtype)
+    w = torch.randn(3, model.nv, generator=torch.Generator().manual_seed(41), dtype=dtype)
     far = q.clone()
-    far[:, :3] += torch.tensor([1000.0, -700.0, 300.0], dtype=F64)
+    offset = torch.tensor([1000.0, -700.0, 300.0], dtype=dtype)
+    far[:, :3] += offset
+    feet = ["FL_FOOT", "HR_FOOT"]
 
     def results(q):
         x = q.clone().requires_grad_()
@@ -841,12 +852,18 @@ def test_a_free_base_far_from_the_origin_loses_no_digits():
                 *torque_jacobian(model, q, qd, tau), *torque_vjp(model, q, qd, tau, w),
                 centroidal_momentum(model, q, qd, tau).A,
                 centroidal_derivatives(model, q, qd, tau).dhdot.dq,
-                joint_torque_regressor(model, q, qd, tau), layer_grad)
+                joint_torque_regressor(model, q, qd, tau), layer_grad,
+                *frame_motion_jacobian(model, feet, q, qd, tau),
+                classical_acceleration_jacobian(model, feet, q, qd, tau).dq,
+                joint_wrench_jacobian(model, q, qd, tau).dq,
+                link_force_jacobian(model, q, qd, tau).dq)
 
     for a, b in zip(results(far), results(q)):
-        close(a, b, 1e-11)
+        close(a, b, tol)
     com = centroidal_momentum(model, far).com - centroidal_momentum(model, q).com
-    close(com, torch.tensor([1000.0, -700.0, 300.0], dtype=F64).expand(3, 3), 1e-12)
+    close(com, (far[:, :3] - q[:, :3]), 10 * tol)
+    if dtype != F64:
+        return
     data = pm.createData()
     qdd = forward_dynamics(model, far, qd, tau)
     for k in range(3):

@@ -2,8 +2,8 @@
 
 World-frame quantities of every link k (``A_k`` its world pose, ``v_k``, ``vd_k`` its local
 twist and acceleration, no gravity), about a fixed point O, the first link's origin
-(:func:`~torchcmtm.kinematics.centred_positions`: the results do not depend on O, and about
-a distant world origin they would lose digits):
+(:func:`~torchcmtm.kinematics.link_poses` with ``centred=True``: the results do not depend
+on O, and about a distant world origin they would lose digits):
 
     M^w_k = A_k^{-T} M_k A_k^{-1},   nu_k = A_k v_k,   alpha_k = A_k vd_k,
     h_k = M^w_k nu_k  (momentum about O),
@@ -53,7 +53,7 @@ from torch import Tensor
 from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
 from .dynamics import world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
-from .kinematics import Kinematics, centred_positions, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .model import Model
 from .spatial import (
     D_matrix,
@@ -118,7 +118,7 @@ def _roots(model: Model) -> Tensor:
 
 
 class _Parts(NamedTuple):
-    """World-axis quantities about the first link's origin O (``centred_positions``)."""
+    """World-axis quantities about the first link's origin O (``link_poses(centred=True)``)."""
 
     kin: Kinematics
     a: Tensor        # (*B, nv, 6) world joint axes
@@ -143,8 +143,8 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
            derivatives: bool) -> _Parts:
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
     _check_total_mass(model)
-    kin = kinematics(model, q, qd, qdd, None)
-    R, p = kin.R, centred_positions(kin.p)            # about the first link's origin
+    kin = kinematics(model, q, qd, qdd, None, centred=True)   # about the first link's origin
+    R, p = kin.R, kin.p
     Mw = inertia_matrix_from_params(*world_inertias(model, R, p))
     nu = vec(apply_A, R, p, kin.v)
     alpha = vec(apply_A, R, p, kin.vd)
@@ -169,7 +169,7 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     hdot_O = Fh.index_select(-2, roots).sum(-2)
     hg = _shift(c, h_O[..., None])[..., 0]
     dhg = _shift(c, hdot_O[..., None])[..., 0]
-    cen = Centroidal(m, c + kin.p[..., 0, :], hg, dhg, _shift(c, A_O))
+    cen = Centroidal(m, c + kin.p_rel[..., 0, :], hg, dhg, _shift(c, A_O))  # + link 0's origin
     return _Parts(kin, a, Mh, Gh, hh, Fh, nu, alpha, c, cen)
 
 

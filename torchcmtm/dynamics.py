@@ -38,7 +38,8 @@ class Dynamics(NamedTuple):
 def world_inertias(model: Model, R: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Inertia of every link in world axes about the origin of ``p``, origin form ``(m, h,
     Ibar)``, from the link poses R (*B, L, 3, 3), p (*B, L, 3) (positions from any fixed
-    origin: :func:`~torchcmtm.kinematics.centred_positions`).
+    origin, e.g. the first link's: :func:`~torchcmtm.kinematics.link_poses` with
+    ``centred=True``).
 
     ``A_k^{-T} M_k A_k^{-1}`` (eq. 11 transformed); shapes (*B, L), (*B, L, 3), (*B, L, 3, 3).
     :func:`~torchcmtm.spatial.inertia_matrix_from_params` gives the 6x6 matrices.
@@ -124,9 +125,17 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``,
         ``f_joint`` equals ``data.f``.
     """
+    return centred_dynamics(model, q, qd, qdd, gravity, f_ext, centred=False)
+
+
+def centred_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, gravity,
+                     f_ext: Tensor | None, centred: bool = True) -> Dynamics:
+    """:func:`inverse_dynamics`, whose ``kin.p`` is, with ``centred``, relative to the first
+    link's origin (:func:`~torchcmtm.kinematics.link_poses`): for the world-frame algorithms
+    that start from its poses (the recursion itself is local and the same)."""
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     base_acc, f_ext, _ = check_loads(model, gravity, f_ext, batch)
-    kin = kinematics(model, q, qd, qdd, base_acc)
+    kin = kinematics(model, q, qd, qdd, base_acc, centred)
     f_link = link_forces(model, kin.v, kin.vd, f_ext)
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
@@ -171,4 +180,4 @@ def potential_energy(model: Model, q: Tensor, gravity=GRAVITY) -> Tensor:
 
 
 __all__ = ["Dynamics", "inverse_dynamics", "kinetic_energy", "potential_energy", "link_forces",
-           "joint_forces", "world_inertias", "check_loads", "GRAVITY"]
+           "joint_forces", "world_inertias", "check_loads", "centred_dynamics", "GRAVITY"]

@@ -181,25 +181,11 @@ def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> 
     return from_levels(model, out, dim)
 
 
-def centred_positions(p: Tensor) -> Tensor:
-    """World link positions (*B, L, 3) relative to the first link's origin.
-
-    The world-frame algorithms (world twists and axes, inertias about the origin and their
-    subtree sums) are covariant under a translation of the origin, and what they return
-    (joint-space quantities, local-frame Jacobians, quantities about the centre of mass)
-    does not depend on it.  About a point of the robot their terms keep the robot's size;
-    about a distant world origin the inertias' ``m p p^T`` terms, and the rounding they carry,
-    grow with the square of the distance (a free base 100 m away lost four to five digits of
-    float32 forward dynamics).
-    """
-    return p - p[..., :1, :]
-
-
 def world_axes(model: Model, R: Tensor, p: Tensor) -> Tensor:
     """World joint axes ``a_r = A_{link(r)} K_r`` of every DoF (*B, nv, 6), twists about the
     origin of ``p``: the ``d theta`` column of ``X_k S_k G_k`` (eqs. 57, 59) in its first block.
     R (*B, L, 3, 3), p (*B, L, 3): the world link poses (positions from any fixed origin,
-    :func:`centred_positions`)."""
+    e.g. the first link's: :func:`link_poses` with ``centred=True``)."""
     return A_vec(model.per_dof(R, -3), model.per_dof(p, -2), model.K_dof)
 
 
@@ -213,18 +199,29 @@ def joint_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
     return mm(model.R_off, R_J), model.p_off + rot(model.R_off, p_J)
 
 
-def link_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def link_poses(model: Model, q: Tensor, centred: bool = False
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """World poses by the pose chain ``A_j = A_{p(j)} A_j^{p(j)}`` (eq. 44, corrected).
 
     q (*B, nq) -> ``R (*B', L, 3, 3)``, ``p (*B', L, 3)`` (world, ``data.oMi``) and the joint
     poses ``R_rel``, ``p_rel`` in the parent frames (:func:`joint_poses`); ``*B'`` is q's
     batch broadcast with the model's.  One Python iteration per tree depth.
+
+    ``centred=True``: ``p`` relative to the first link's origin (a root: its world position
+    is ``p_rel[..., 0, :]``), the chain started from the roots' placements relative to it.
+    The world-frame algorithms (world twists and axes, inertias about the origin and their
+    subtree sums) are covariant under a translation of the origin, and what they return
+    (joint-space quantities, local-frame Jacobians, quantities about the centre of mass)
+    does not depend on it.  About a point of the robot their terms keep the robot's size;
+    about a distant world origin the inertias' ``m p p^T`` terms grow with the square of the
+    distance, and world positions subtracted after the chain keep its rounding
+    ``|p| eps``: a free base 1 km away lost about a tenth of float32 forward dynamics.
     """
     R_rel, p_rel = joint_poses(model, q)
     batch = torch.broadcast_shapes(R_rel.shape[:-3], p_rel.shape[:-2])
     R_rel, p_rel = R_rel.expand(batch + R_rel.shape[-3:]), p_rel.expand(batch + p_rel.shape[-2:])
     Rr, pr = to_levels(model, R_rel, -3), to_levels(model, p_rel, -2)
-    Rs, ps = [Rr[0]], [pr[0]]
+    Rs, ps = [Rr[0]], [pr[0] - p_rel[..., :1, :] if centred else pr[0]]   # level 0: roots
     for d in range(1, model.n_levels):
         idx = model.level_parent[d]
         Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
@@ -233,19 +230,20 @@ def link_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]
     return from_levels(model, Rs, -3), from_levels(model, ps, -2), R_rel, p_rel
 
 
-def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None
-               ) -> Kinematics:
+def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None,
+               centred: bool = False) -> Kinematics:
     """CMTM chain ``X_j = X_{p(j)} X_j^{p(j)}`` with base ``X_0 = X(E, 0, base_acc)``.
 
     Unchecked core of :func:`forward_kinematics`.  q (*B, nq), qd, qdd (*B, nv),
-    base_acc (*B, 6) or None (zero).  The poses come from :func:`link_poses`; the twists
+    base_acc (*B, 6) or None (zero).  The poses come from :func:`link_poses` (``centred``:
+    ``p`` relative to the first link's origin, for the world-frame algorithms); the twists
     and accelerations from the local recursions of eqs. (46) and (48).
     """
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     if base_acc is not None:
         batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
     L = model.n_links
-    R, p, R_rel, p_rel = link_poses(model, q)
+    R, p, R_rel, p_rel = link_poses(model, q, centred)
     v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
     a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
     R, R_rel = (x.expand(batch + (L, 3, 3)) for x in (R, R_rel))
@@ -271,7 +269,8 @@ class WorldMotion(NamedTuple):
     """Link motion in world axes, about the first link's origin, model order.
 
     R (*B, L, 3, 3): world orientations; p (*B, L, 3): positions relative to the first
-    link's origin (:func:`centred_positions`), about which all twists are taken;
+    link's origin (:func:`link_poses` with ``centred=True``), about which all twists are
+    taken;
     a (*B, nv, 6): world axes ``A_k K_r``;
     nu, alpha (*B, L, 6): ``A_j v_j``, ``A_j vd_j``; sigma, varsigma (*B, L, 6): the world
     joint twist ``A_j K_j psi_j`` and its rate ``A_j K_j psidot_j``.
@@ -297,17 +296,16 @@ def world_motion(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Ten
     chain needs transforms.  ``sigma_j = sum_r a_r psi_r`` over the joint's DoFs.
     """
     q, qd, qdd, _ = as_state(model, q, qd, qdd)
-    R, p, _, _ = link_poses(model, q)
+    R, p, _, _ = link_poses(model, q, centred=True)
     return world_motion_at(model, R, p, qd, qdd, base_acc)
 
 
 def world_motion_at(model: Model, R: Tensor, p: Tensor, qd: Tensor, qdd: Tensor,
                     base_acc: Tensor | None) -> WorldMotion:
     """:func:`world_motion` from the world poses ``R (*B, L, 3, 3)``, ``p (*B, L, 3)`` of
-    :func:`link_poses` (unchecked): the part after the pose chain, about the first link's
-    origin (:func:`centred_positions`; ``base_acc`` has no angular part, so it is the same
+    :func:`link_poses` with ``centred=True`` (unchecked): the part after the pose chain,
+    about the first link's origin (``base_acc`` has no angular part, so it is the same
     twist about any point)."""
-    p = centred_positions(p)
     batch = torch.broadcast_shapes(R.shape[:-3], p.shape[:-2], qd.shape[:-1], qdd.shape[:-1],
                                    *(() if base_acc is None else (base_acc.shape[:-1],)))
     R, p = R.expand(batch + R.shape[-3:]), p.expand(batch + p.shape[-2:])
@@ -456,4 +454,4 @@ def base_acceleration(model: Model, gravity, batch: torch.Size | None = None) ->
 __all__ = ["Kinematics", "FrameMotion", "WorldMotion", "forward_kinematics", "frame_motion",
            "classical_acceleration",
            "joint_transforms", "joint_poses", "link_poses", "frame_placements", "world_motion",
-           "world_motion_at", "subtree_sum", "ancestor_sum", "world_axes", "centred_positions"]
+           "world_motion_at", "subtree_sum", "ancestor_sum", "world_axes"]

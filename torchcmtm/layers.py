@@ -36,7 +36,7 @@ from ._checks import (
     check_model,
     index_list,
 )
-from .dynamics import GRAVITY, check_f_ext, check_loads, inverse_dynamics
+from .dynamics import GRAVITY, centred_dynamics, check_f_ext, check_loads, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
@@ -266,7 +266,7 @@ def _vjp_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Tensor
     (:func:`~torchcmtm.kinematics.link_poses`), the joint velocities ``psi``, ``psidot`` and,
     with coords "q", the jet of the coordinate rates (one
     :func:`~torchcmtm.jacobians._rate_jets` evaluation; ``[]`` otherwise)."""
-    R, p, _, _ = link_poses(model, q)
+    R, p, _, _ = link_poses(model, q, centred=True)
     groups = _rate_jets(model, q, qd, qdd) if coords == "q" else []
     return (R, p, *_velocities(qd, qdd, groups), groups)
 
@@ -311,7 +311,7 @@ def _torques_and_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Te
     first order gives ``psi``, ``psidot`` as :func:`~torchcmtm.velocity_from_qdot` does)."""
     groups = _rate_jets(model, q, qd, qdd) if coords == "q" else []
     psi, psid = _velocities(qd, qdd, groups)
-    dyn = inverse_dynamics(model, q, psi, psid, gravity, f_ext)
+    dyn = centred_dynamics(model, q, psi, psid, gravity, f_ext)
     extra = (psi, psid, *_jet_tensors(groups)) if groups else ()
     return (dyn.tau, dyn.kin.R, dyn.kin.p, *extra)
 

@@ -38,7 +38,7 @@ from torch import Tensor
 
 from ._checks import as_real, as_state, check_floating, check_int, check_model, check_values
 from .dynamics import GRAVITY
-from .kinematics import Kinematics, base_acceleration, centred_positions, kinematics, world_axes
+from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
 from .model import Model
 from .spatial import apply_A_invT, apply_A_T, skew
 
@@ -132,11 +132,10 @@ def _world_link_regressors(model: Model, kin: Kinematics) -> Tensor:
 
 def _kinematics(model: Model, q, qd, qdd, gravity) -> Kinematics:
     """The state's kinematics with the positions relative to the first link's origin
-    (:func:`~torchcmtm.kinematics.centred_positions`): the regressors are the same about any
-    origin, and about a distant one they would lose digits."""
+    (:func:`~torchcmtm.kinematics.link_poses` with ``centred=True``): the regressors are the
+    same about any origin, and about a distant one they would lose digits."""
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
-    kin = kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch))
-    return kin._replace(p=centred_positions(kin.p))
+    return kinematics(model, q, qd, qdd, base_acceleration(model, gravity, batch), centred=True)
 
 
 def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,

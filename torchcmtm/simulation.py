@@ -41,7 +41,14 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
-from .dynamics import GRAVITY, check_f_ext, check_loads, inverse_dynamics, world_inertias
+from .dynamics import (
+    GRAVITY,
+    centred_dynamics,
+    check_f_ext,
+    check_loads,
+    inverse_dynamics,
+    world_inertias,
+)
 from .jacobians import (
     COORDS,
     _coordinate_jet,
@@ -53,7 +60,7 @@ from .jacobians import (
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, centred_positions, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .layers import (
     PARAMS,
     ModelModule,
@@ -72,9 +79,11 @@ from .spatial import inertia_apply, so3_exp, so3_log, so3_right_jacobian
 
 
 def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
-    """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc),
-    about the first link's origin (:func:`~torchcmtm.kinematics.centred_positions`)."""
-    p = centred_positions(kin.p)
+    """Joint-space inertia ``M (*B, nv, nv)`` from link poses (CRBA, see the module doc);
+    ``kin.p`` relative to the first link's origin (``centred=True`` of
+    :func:`~torchcmtm.kinematics.kinematics`), or to any fixed point: the result does not
+    depend on it, but about a distant one its terms would lose digits."""
+    p = kin.p
     m, h, Ibar = world_inertias(model, kin.R, p)
     packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
     packed = model.per_dof(packed, -2)
@@ -96,7 +105,8 @@ def mass_matrix(model: Model, q: Tensor) -> Tensor:
     (symmetrised) and ``torque_jacobian(...).dqdd``.
     """
     q, _, _, _ = as_state(model, q)
-    return mass_matrix_from_kinematics(model, kinematics(model, q, None, None, None))
+    return mass_matrix_from_kinematics(model, kinematics(model, q, None, None, None,
+                                                          centred=True))
 
 
 # --- forward dynamics ----------------------------------------------------------------------
@@ -126,7 +136,7 @@ def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
     tau = _as_tau(model, tau, batch)
     # against the torques' batch too (the inverse dynamics sees the state's alone)
     check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
-    dyn = inverse_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
+    dyn = centred_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
     # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
     chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
     chol = torch.where((info == 0)[..., None, None], chol, torch.nan)
