@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -41,7 +42,7 @@ import torch
 from torch import Tensor
 
 from ._cache import SharedCache
-from ._checks import as_index, as_real, check_flag, check_floating
+from ._checks import as_index, as_real, caller_stacklevel, check_flag, check_floating
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -595,6 +596,11 @@ class Model:
         here) and free-flyer.  Joint names are ``pin_model.names[1:]``; link names are the
         BODY frames attached to each joint where Pinocchio has them; every other BODY,
         FIXED_JOINT and OP_FRAME frame becomes a named frame.
+
+        A :class:`Model` holds the rigid bodies only: a non-zero ``pin_model.armature``
+        (rotor inertia, Pinocchio's ``tau += armature * a``, ``M += diag(armature)``) is
+        not carried over, nor is ``pin_model.gravity`` (pass ``gravity=`` to the
+        functions); either raises a :class:`UserWarning` that says so.
         """
         import numpy as np
         import pinocchio as pin
@@ -691,6 +697,18 @@ class Model:
             x[huge] = np.copysign(np.inf, x[huge])
             return torch.tensor(x)
 
+        armature = np.array(pin_model.armature, dtype=np.float64)
+        if np.any(armature != 0):
+            warnings.warn(f"from_pinocchio: pin_model.armature is not carried over (a Model "
+                          f"has no rotor inertias; non-zero on {int(np.sum(armature != 0))} "
+                          f"of {armature.size} DoFs, max {armature.max():g}): add "
+                          "armature * qdd to the torques and diag(armature) to the mass "
+                          "matrix", UserWarning, stacklevel=caller_stacklevel())
+        gravity = np.array(pin_model.gravity.vector, dtype=np.float64)
+        if not np.array_equal(gravity, [0.0, 0.0, -9.81, 0.0, 0.0, 0.0]):
+            warnings.warn(f"from_pinocchio: pin_model.gravity {gravity.tolist()} is not part "
+                          "of a Model, whose functions take gravity= (default (0, 0, -9.81))",
+                          UserWarning, stacklevel=caller_stacklevel())
         return cls(names, link_names, parents, types, t64(axes), t64(Rs), t64(ps),
                    t64(masses), t64(coms), t64(inertias), frames, lim(lower), lim(upper),
                    lim(vlim), lim(tlim), cont, name=pin_model.name or "robot")
