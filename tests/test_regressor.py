@@ -319,6 +319,32 @@ def test_base_regressor_reproduces_the_torques_of_new_states(name):
     assert again.independent.tolist() == bp.independent.tolist()
 
 
+def test_base_columns_of_a_regressor_with_friction_columns():
+    """``[Y | diag(qd) | diag(sign(qd))]`` (viscous and Coulomb friction, 2 nv columns of the
+    user's own): the inertial set is unchanged, every friction column is independent, and
+    the base parameters of new states reproduce torques with friction."""
+    model = rb.torch_model("ur5")
+    q, qd, qdd = rb.random_state(model, 11, batch=(400,))
+
+    def stacked(q, qd, qdd):
+        Y = joint_torque_regressor(model, q, qd, qdd)
+        return torch.cat((Y, torch.diag_embed(qd), torch.diag_embed(qd.sign())), dim=-1)
+
+    W = stacked(q, qd, qdd)
+    inertial = base_columns(joint_torque_regressor(model, q, qd, qdd).flatten(0, 1))
+    bp = base_columns(W.flatten(0, 1))
+    n = 10 * model.n_links
+    assert bp.independent.tolist() == (inertial.independent.tolist()
+                                       + list(range(n, n + 2 * model.nv)))
+    assert bp.independent.numel() == int(torch.linalg.matrix_rank(W.flatten(0, 1)))
+    fv, fc = torch.linspace(0.1, 0.6, model.nv, dtype=F64), torch.full((model.nv,), 0.3,
+                                                                        dtype=F64)
+    theta = torch.cat((inertial_parameters(model), fv, fc))
+    q, qd, qdd = rb.random_state(model, 12, batch=(20,))
+    tau = inverse_dynamics(model, q, qd, qdd).tau + fv * qd + fc * qd.sign()
+    close(bp.columns(stacked(q, qd, qdd)) @ bp.reduce(theta), tau, 1e-10)
+
+
 def _scaled(model, s: float):
     """The model with every length scaled by s (offsets, centres of mass; inertia by s^2)."""
     return model.replace(p_off=model.p_off * s, com=model.com * s,
@@ -374,13 +400,17 @@ def test_base_parameters_argument_errors():
     with pytest.raises(ValueError, match=r"gravity must be one vector \(3,\) or None, got a "
                                          r"batch of shape \(2,\)"):
         base_parameters(model, gravity=torch.zeros(2, 3, dtype=F64))
-    with pytest.raises(ValueError, match=r"W must be a stacked regressor \(n, 10 L\) with at "
-                                         r"least as many rows as columns"):
+    with pytest.raises(ValueError, match=r"W must be a stacked regressor \(n, p\) with p >= 1 "
+                                         r"columns and at least as many rows as columns"):
         base_columns(torch.zeros(5, 20, dtype=F64))
     with pytest.raises(ValueError, match=r"flatten\(0, -2\)"):
         base_columns(torch.zeros(30, 2, 20, dtype=F64))
-    with pytest.raises(ValueError, match="W must have shape"):
-        base_columns(torch.zeros(30, 7, dtype=F64))
+    with pytest.raises(ValueError, match=r"p >= 1 columns"):
+        base_columns(torch.zeros(30, 0, dtype=F64))
+    with pytest.raises(TypeError, match=r"W must be a float32 or float64 tensor \(n, p\)"):
+        base_columns(torch.zeros(30, 7, dtype=torch.float16))
+    with pytest.raises(TypeError, match=r"W must be a float32 or float64 tensor .* got list"):
+        base_columns([[0.0]])
     with pytest.raises(ValueError, match=r"tol must be in \(0, 1\)"):
         base_columns(torch.randn(30, 20, dtype=F64), tol=0.0)
     W = torch.randn(30, 20, dtype=F64)

@@ -197,19 +197,25 @@ class BaseParameters(NamedTuple):
         check_floating(name, x, f"(*, {n})", n)
 
     def reduce(self, pi: Tensor) -> Tensor:
-        """``pi_b (*, n_b)`` of inertial parameters ``pi (*, 10 L)``."""
+        """``pi_b (*, n_b)`` of the parameters ``pi (*, n_b + n_d)`` (inertial parameters
+        ``(*, 10 L)``, with the user's own appended where W had their columns)."""
         self._check("pi", pi)
         return pi[..., self.independent.to(pi.device)] + pi[..., self.dependent.to(
             pi.device)] @ self.beta.to(pi).mT
 
     def columns(self, Y: Tensor) -> Tensor:
-        """The base regressor ``Y_b (*, n_b)``: the independent columns of ``Y (*, 10 L)``."""
+        """The base regressor ``Y_b (*, n_b)``: the independent columns of ``Y (*, n_b +
+        n_d)``."""
         self._check("Y", Y)
         return Y[..., self.independent.to(Y.device)]
 
 
 def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
-    """Base parameters of a stacked regressor ``W (n, 10 L)`` (Gautier's numerical method).
+    """Base parameters of a stacked regressor ``W (n, p)`` (Gautier's numerical method).
+
+    W is usually ``Y.flatten(0, -2)`` of :func:`joint_torque_regressor` (p = 10 L), or that
+    with columns of the user's own appended, e.g. ``[Y | diag(qd) | diag(sign(qd))]`` for
+    viscous and Coulomb friction: any p columns.
 
     Column k of W is independent when the k-th diagonal entry of the QR factor of W (columns
     in their order) exceeds ``tol`` times the largest one: it is not a combination of the
@@ -222,13 +228,14 @@ def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
     not excite a combination leave it out; :func:`base_parameters` samples generic states
     (Gautier, "Numerical calculation of the base inertial parameters of robots", 1991).
     """
-    check_floating("W", W, "(n, 10 L)")
-    if W.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"W must be float32 or float64 (QR factorisation), got {W.dtype}")
-    if W.ndim != 2 or W.shape[0] < W.shape[1]:
-        raise ValueError(f"W must be a stacked regressor (n, 10 L) with at least as many rows "
-                         f"as columns (a regressor Y (*B, nv, 10 L) stacks as "
-                         f"Y.flatten(0, -2)), got {tuple(W.shape)}")
+    if not isinstance(W, Tensor) or W.dtype not in (torch.float32, torch.float64):
+        got = f"a {W.dtype} tensor" if isinstance(W, Tensor) else type(W).__name__
+        raise TypeError(f"W must be a float32 or float64 tensor (n, p) (QR factorisation), "
+                        f"got {got}")
+    if W.ndim != 2 or W.shape[1] < 1 or W.shape[0] < W.shape[1]:
+        raise ValueError(f"W must be a stacked regressor (n, p) with p >= 1 columns and at "
+                         f"least as many rows as columns (a regressor Y (*B, nv, 10 L) stacks "
+                         f"as Y.flatten(0, -2)), got {tuple(W.shape)}")
     tol = math.sqrt(torch.finfo(W.dtype).eps) if tol is None else as_real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
