@@ -248,7 +248,8 @@ BAD_INPUTS = {
     "batch_mismatch": (dict(q=torch.zeros(3, 6, dtype=F64), qd=torch.zeros(2, 6, dtype=F64)),
                        ValueError, "do not broadcast"),
     "f_ext_shape": (dict(f_ext=torch.zeros(5, 6, dtype=F64)), ValueError, "f_ext"),
-    "f_ext_not_tensor": (dict(f_ext=[[0.0] * 6] * 6), ValueError, "f_ext"),
+    "f_ext_not_tensor": (dict(f_ext=[[0.0] * 6] * 6), TypeError, r"f_ext must be a tensor .* "
+                                                                 r"or None, got list"),
     "f_ext_dtype": (dict(f_ext=torch.zeros(6, 6, dtype=torch.float32)), TypeError, "f_ext"),
     "gravity_shape": (dict(gravity=(0.0, -9.81)), ValueError, "gravity"),
     "gravity_dtype": (dict(gravity=torch.zeros(3, dtype=torch.float32)), TypeError, "gravity"),

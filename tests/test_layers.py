@@ -372,7 +372,7 @@ def test_analytical_backwards_refuse_differentiated_axes():
 
 def test_non_tensor_f_ext_is_refused_by_the_layer_path():
     q, qd, qdd = state(TREE, (2,), seed=20)
-    with pytest.raises(ValueError, match="f_ext must be a tensor"):
+    with pytest.raises(TypeError, match="f_ext must be a tensor"):
         tc.inverse_dynamics_ad(TREE, q, qd, qdd, f_ext=[[0.0] * 6] * TREE.n_links)
 
 

@@ -395,6 +395,8 @@ def test_base_parameters_argument_errors():
         base_parameters(model, n_samples=10.0)
     with pytest.raises(ValueError, match="parameter batch"):
         base_parameters(model.replace(mass=model.mass.expand(3, -1)))
+    with pytest.raises(ValueError, match="base_parameters needs a model with data .* meta"):
+        base_parameters(model.to(device="meta"))
     with pytest.raises(TypeError, match="generator must be a torch.Generator"):
         base_parameters(model, generator=0)
     with pytest.raises(ValueError, match=r"gravity must be one vector \(3,\) or None, got a "

@@ -148,7 +148,8 @@ def test_float32_basis_and_list_input():
     [
         ({"t": torch.tensor([-0.01], dtype=F64)}, ValueError, r"t must lie in .*\[0.0, 2.0\]"),
         ({"t": torch.tensor([float("nan")], dtype=F64)}, ValueError, "t must lie in"),
-        ({"t": torch.zeros(2, 2, dtype=F64)}, ValueError, r"shape \(T,\), got shape \(2, 2\)"),
+        ({"t": torch.zeros(2, 2, dtype=F64)}, ValueError, r"shape \(T,\), got shape \(2, 2\)$"),
+        ({"t": 0.3}, ValueError, r"shape \(T,\), got shape \(\) \(one time t is \[t\]\)"),
         ({"t": torch.zeros(3, dtype=torch.int64)}, TypeError, "t must be a floating"),
         ({"n_basis": 4}, ValueError, "n_basis must be > degree"),
         ({"degree": 0}, ValueError, "degree must be an int >= 1"),

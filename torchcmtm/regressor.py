@@ -282,6 +282,10 @@ def base_parameters(model: Model, n_samples: int = 100, gravity=GRAVITY,
     model's dtype (a float32 model's rounding would pass float64's).
     """
     check_model(model)
+    if model.device.type == "meta":
+        raise ValueError("base_parameters needs a model with data (it samples states within "
+                         "the joint limits and factorises their regressors), got one on the "
+                         "meta device")
     if model.param_batch != torch.Size():
         raise ValueError(f"base_parameters: the model has a parameter batch "
                          f"{tuple(model.param_batch)}; give one model")

@@ -33,6 +33,7 @@ from ._checks import as_real, check_int
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
 ArrayLike = Tensor | np.ndarray | Sequence[float] | float
+Times = Tensor | np.ndarray | Sequence[float]  # sample times (T,): one time is [t]
 Constraint = tuple[float, int, ArrayLike]
 _Mats = tuple[Tensor, Tensor, Tensor]
 
@@ -89,7 +90,7 @@ def _local_coefficients(degree: int, derivative: int) -> tuple[tuple[float, ...]
     return tuple(rows)
 
 
-def _as_time_vector(t: ArrayLike) -> Tensor:
+def _as_time_vector(t: Times) -> Tensor:
     """``t`` as a 1-d floating tensor: tensors as given, NumPy float16/32/64 arrays in their
     own dtype (copied, native byte order), other float widths, integer arrays and
     sequences of real numbers as float64."""
@@ -105,7 +106,8 @@ def _as_time_vector(t: ArrayLike) -> Tensor:
     if not t.is_floating_point():
         raise TypeError(f"t must be a floating-point tensor, got dtype {t.dtype}")
     if t.ndim != 1:
-        raise ValueError(f"t must have shape (T,), got shape {tuple(t.shape)}")
+        raise ValueError(f"t must have shape (T,), got shape {tuple(t.shape)}"
+                         + (" (one time t is [t])" if t.ndim == 0 else ""))
     return t
 
 
@@ -419,7 +421,7 @@ class BSplineTrajectory(nn.Module):
         return self.a_p + self.null_basis @ self.z
 
     # ---------------------------------------------------------------------- evaluation
-    def basis_matrices(self, t: ArrayLike) -> tuple[Tensor, Tensor, Tensor]:
+    def basis_matrices(self, t: Times) -> tuple[Tensor, Tensor, Tensor]:
         """Basis matrices ``(B0, B1, B2)``, each ``(T, n_basis)``, at times ``t`` ``(T,)``.
 
         ``q = B0 a``, ``qd = B1 a``, ``qdd = B2 a``, so ``dvec(q)/dvec(a) = B0 (kron) I_dim``
@@ -449,7 +451,7 @@ class BSplineTrajectory(nn.Module):
             self._cache = (t, *key, mats)
         return mats
 
-    def forward(self, t: ArrayLike) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, t: Times) -> tuple[Tensor, Tensor, Tensor]:
         """Positions, velocities, accelerations at times ``t`` ``(T,)``.
 
         Returns:
@@ -464,7 +466,7 @@ class BSplineTrajectory(nn.Module):
         return self.constraint_matrix @ self.control_points - self.constraint_values
 
     @torch.no_grad()
-    def fit(self, t: ArrayLike, q: ArrayLike) -> BSplineTrajectory:
+    def fit(self, t: Times, q: ArrayLike) -> BSplineTrajectory:
         """Set ``z`` by least squares so that ``q(t)`` fits samples ``q`` (warm start).
 
         Args:
