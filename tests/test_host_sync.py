@@ -109,6 +109,7 @@ def _cases(m):
         "coordinate_jet": lambda: tc.coordinate_jet(m, q, qd, qdd),
         "forward_dynamics_derivatives_q": lambda: tc.forward_dynamics_derivatives(
             m, q, qd, tau, coords="q"),
+        "integrate_difference": lambda: tc.difference(m, q, tc.integrate(m, qd, qdd)),
         "rollout": lambda: tc.rollout(m, q, qd, tau[:, None].expand(B, 3, m.nv), 0.01),
         "rollout_callables": lambda: tc.rollout(
             m, q, qd, lambda k, q, qd: -q - qd, 0.01, n_steps=3,

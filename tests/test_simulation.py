@@ -16,6 +16,7 @@ from torch.func import jacfwd, jacrev
 
 from torchcmtm import (
     InverseDynamics,
+    JointType,
     ModelBuilder,
     centroidal_derivatives,
     centroidal_momentum,
@@ -36,6 +37,7 @@ from torchcmtm.jacobians import _jet_inverse
 from torchcmtm.layers import ModelModule
 from torchcmtm.simulation import (
     ForwardDynamics,
+    difference,
     forward_dynamics,
     forward_dynamics_ad,
     forward_dynamics_derivatives,
@@ -391,6 +393,58 @@ def test_integrate_spherical_composes_rotations():
     for k in range(model.n_links):
         sl = slice(3 * k, 3 * k + 3)
         close(so3_exp(out[..., sl]), so3_exp(q[..., sl]) @ so3_exp(v[..., sl]), 1e-14)
+
+
+@pytest.mark.parametrize("name", ["solo12", "talos_reduced", *rb.TREES])
+def test_difference_matches_pinocchio_and_inverts_integrate(name):
+    """pin.difference (continuous joints wrapped, spherical and free joints by the SO(3) and
+    SE(3) logarithms); difference(q0, integrate(q0, v)) = v for rotations below pi, and
+    integrate(q0, difference(q0, q1)) is q1's configuration."""
+    if name in rb.TREES:
+        _, pm, model = rb.tree(name, seed=30)
+    else:
+        pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    q0, _, _ = rb.random_state(model, 31, batch=(4,))
+    q1, _, _ = rb.random_state(model, 32, batch=(4,))
+    d = difference(model, q0, q1)
+    assert d.shape == (4, model.nv)
+    for k in range(4):
+        close(d[k], pin.difference(pm, rb.pin_config(model, q0[k]), rb.pin_config(model, q1[k])),
+              1e-14)
+    close(difference(model, q1, integrate(model, q0, d)), torch.zeros_like(d), 1e-14)
+    v = rb.random_state(model, 33, batch=(4,), max_angle=3.0)[0]
+    if model.joint_types[0] == JointType.FREE:
+        v[..., :3] *= 3.0
+    close(difference(model, q0, integrate(model, q0, v)), v, 1e-13)
+
+
+def test_difference_is_smooth_at_zero_and_across_the_wrap_of_integrate():
+    """d difference(q0, q0 (+) v) / dv = E at v = 0 (finite at q1 = q0); a base turning in
+    place past yaw pi, where integrate's rotation vector jumps, has the same step every
+    time; shapes broadcast; arguments are named."""
+    model = rb.torch_model("solo12")
+    q0 = rb.random_state(model, 34)[0]
+    J = torch.func.jacrev(lambda v: difference(model, q0, integrate(model, q0, v)))(
+        torch.zeros(model.nv, dtype=F64))
+    close(J, torch.eye(model.nv, dtype=F64), 1e-14)
+    q = torch.zeros(model.nq, dtype=F64)
+    step = torch.zeros(model.nv, dtype=F64)
+    step[5] = 0.05                                              # yaw rate 0.05 per step
+    yaw = []
+    for _ in range(80):                                         # 4 rad: past pi
+        nxt = integrate(model, q, step)
+        close(difference(model, q, nxt), step, 1e-14)
+        yaw.append(float(nxt[5]))
+        q = nxt
+    assert max(yaw) > 3.0 and min(yaw) < -2.0                  # the coordinates jumped
+    qs = rb.random_state(model, 35, batch=(3, 1))[0]
+    assert difference(model, qs, q0).shape == (3, 1, model.nv)
+    with pytest.raises(ValueError, match=r"q1 must have shape \(\*B, 18\) .*q_from_pinocchio"):
+        difference(model, q0, torch.zeros(19, dtype=F64))
+    with pytest.raises(ValueError, match=r"\bq0 must have shape"):
+        difference(model, torch.zeros(3, dtype=F64), q0)
+    with pytest.raises(TypeError, match="q1 must be a torch.Tensor"):
+        difference(model, q0, q0.tolist())
 
 
 def _double_pendulum():

@@ -40,7 +40,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import _CHECK_FINITE, _tensor, as_state, check_broadcast, check_flag
+from ._checks import (
+    _CHECK_FINITE,
+    _tensor,
+    as_state,
+    check_broadcast,
+    check_flag,
+    check_model,
+    constant_tensor,
+)
 from .dynamics import (
     GRAVITY,
     centred_dynamics,
@@ -73,7 +81,13 @@ from .layers import (
     _with_params,
 )
 from .model import JointType, Model
-from .spatial import inertia_apply, so3_exp, so3_log, so3_right_jacobian
+from .spatial import (
+    inertia_apply,
+    so3_exp,
+    so3_log,
+    so3_right_jacobian,
+    so3_right_jacobian_inv,
+)
 
 # --- mass matrix ---------------------------------------------------------------------------
 
@@ -431,6 +445,42 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
     return out
 
 
+def difference(model: Model, q0: Tensor, q1: Tensor) -> Tensor:
+    """``q1 (-) q0``: the tangent vector v (v layout) with ``integrate(model, q0, v) = q1``.
+
+    The inverse of :func:`integrate` (Pinocchio's ``difference``): revolute and prismatic
+    joints subtract, continuous joints wrapped to the shorter way round, ``[-pi, pi)``; a
+    spherical joint gives ``log(R0^T R1)`` (:func:`~torchcmtm.spatial.so3_log`, angle in
+    ``[0, pi]``); a free root the SE(3) logarithm of ``A0^{-1} A1``: ``w = log(R0^T R1)``,
+    ``v_lin = J_l(w)^{-1} R0^T (p1 - p0)``.  So it measures errors between configurations
+    (costs, feedback) in the tangent coordinates, with no jump where :func:`integrate`
+    wraps a rotation vector.  Differentiable, also at ``q1 = q0``.
+
+    q0, q1: (*B, nq) -> (*B, nv).
+    """
+    check_model(model)
+    _tensor("q1", q1, model, model.nq, configuration=True)          # Pinocchio's size: a hint
+    q0, q1, _, batch = as_state(model, q0, q1, names=("q0", "q1", "qdd"))   # nq == nv
+    q0, q1 = q0.expand(batch + q0.shape[-1:]), q1.expand(batch + q1.shape[-1:])
+    out = q1 - q0
+    wrapped = [model.v_start[i] for i, c in enumerate(model.continuous) if c]
+    if wrapped:
+        cols = constant_tensor(wrapped, torch.long, model.device)
+        out = _with_columns(out, cols, torch.remainder(out[..., cols] + math.pi, 2 * math.pi)
+                            - math.pi)
+    for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
+        a, b = q0[..., dofs], q1[..., dofs]
+        R0 = so3_exp(a[..., -3:])
+        w = so3_log(R0.mT @ so3_exp(b[..., -3:]))
+        if t == JointType.SPHERICAL:
+            new = w
+        else:
+            lin = so3_right_jacobian_inv(-w) @ (R0.mT @ (b[..., :3] - a[..., :3])[..., None])
+            new = torch.cat((lin[..., 0], w), dim=-1)
+        out = _with_columns(out, dofs.flatten(), new.flatten(-2))
+    return out
+
+
 def _check_dt(model: Model, dt):
     """``dt`` of :func:`rollout`: a positive finite real number (as a float), or a 0-d
     floating-point tensor of the model's dtype, on its device or the CPU (values read under
@@ -593,6 +643,7 @@ __all__ = [
     "forward_dynamics_ad",
     "ForwardDynamics",
     "integrate",
+    "difference",
     "Rollout",
     "rollout",
     "mass_matrix_from_kinematics",
