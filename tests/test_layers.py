@@ -184,21 +184,30 @@ def test_batched_model_parameters():
     assert max(rel(a, b) for a, b in zip(ga, gp)) < 1e-12
 
 
-def test_learnable_parameters_and_fext_gradients_equal_autograd():
-    robot = ModelModule(TREE, learnable=("mass", "com", "inertia", "p_off", "R_off"))
+@pytest.mark.parametrize("coords", COORDS)
+def test_learnable_parameters_and_fext_gradients_equal_autograd(coords):
+    """Every parameter learnable, rotor inertias included (non-zero, on every DoF type)."""
+    tree = TREE.replace(armature=torch.linspace(0.05, 0.5, TREE.nv, dtype=F64))
+    robot = ModelModule(tree, learnable=("mass", "com", "inertia", "p_off", "R_off",
+                                         "armature"))
     assert {n for n, _ in robot.named_parameters()} == set(TREE.parameters())
-    q, qd, qdd = state(TREE, (4,), seed=7)
+    x = state(TREE, (4,), seed=7, requires_grad=True)
     f_ext = randn(4, TREE.n_links, 6).requires_grad_()
     results = []
     for analytical in (True, False):
         robot.zero_grad()
-        layer = InverseDynamics(robot, return_wrenches=True, analytical_grad=analytical)
-        tau, f = layer(q, qd, qdd, f_ext)
-        (tau.square().sum() + f.square().sum()).backward()
-        results.append([p.grad.clone() for p in robot.parameters()] + [f_ext.grad.clone()])
-        f_ext.grad = None
+        for wrenches in (False, True):
+            layer = InverseDynamics(robot, coords=coords, return_wrenches=wrenches,
+                                    analytical_grad=analytical)
+            out = layer(*x, f_ext)
+            tau, f = out if wrenches else (out, torch.zeros(()))
+            (tau.square().sum() + f.square().sum()).backward()
+        results.append([p.grad.clone() for p in [*robot.parameters(), *x, f_ext]])
+        for t in (*x, f_ext):
+            t.grad = None
     names = [n for n, _ in robot.named_parameters()]
     assert results[0][names.index("mass")].abs().min() > 0  # every mass gets a gradient
+    assert results[0][names.index("armature")].abs().min() > 0
     assert max(rel(a, b) for a, b in zip(*results)) < 1e-12
 
 

@@ -63,23 +63,21 @@ def test_from_pinocchio_matches_pinocchio(name):
     assert (model.joint_types[0] == JointType.FREE) == rb.is_floating(name)
 
 
-def test_from_pinocchio_warns_of_what_a_model_does_not_hold():
-    """Rotor inertias and a non-default gravity are not part of a Model: said, not dropped
-    silently; the rigid-body part is unchanged (rnea with the armature differs from the
-    library's torques by exactly armature * a)."""
+def test_from_pinocchio_carries_the_armature_and_warns_of_gravity():
+    """The rotor inertias become Model.armature (tests/test_armature.py checks their
+    dynamics); a non-default gravity is not part of a Model: said, not dropped silently."""
     pm = rb.pin_model("ur5")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Model.from_pinocchio(pm)                                 # defaults: no warning
     pm.armature[:] = np.linspace(0.0, 0.5, pm.nv)
-    with pytest.warns(UserWarning, match=r"armature is not carried over .* 5 of 6 DoFs, max "
-                                         r"0\.5\): add armature \* qdd"):
-        model = Model.from_pinocchio(pm)
+    model = Model.from_pinocchio(pm)
+    assert torch.equal(model.armature, torch.as_tensor(pm.armature))
     q, qd, qdd = rb.random_state(model, 3)
     tau = inverse_dynamics(model, q, qd, qdd).tau
     data = pm.createData()
     want = pin.rnea(pm, data, rb.pin_config(model, q), rb.np64(qd), rb.np64(qdd))
-    assert np.allclose(want - pm.armature * rb.np64(qdd), rb.np64(tau), rtol=0, atol=1e-12)
+    assert np.allclose(want, rb.np64(tau), rtol=0, atol=1e-12)
     pm = rb.pin_model("ur5")
     pm.gravity.linear = np.array([0.0, 0.0, -1.62])
     with pytest.warns(UserWarning, match=r"gravity \[0\.0, 0\.0, -1\.62, 0\.0, 0\.0, 0\.0\] "

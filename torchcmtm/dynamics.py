@@ -22,7 +22,7 @@ GRAVITY = (0.0, 0.0, -9.81)
 class Dynamics(NamedTuple):
     """Inverse dynamics results, in model order.
 
-    tau (*B, nv): joint torques/forces (eq. 39).
+    tau (*B, nv): joint torques/forces (eq. 39), with the rotor inertias' ``armature * psidot``.
     f_joint (*B, L, 6): wrench ``f_j^{p(j)}`` transmitted by each joint, in the link frame
         (eq. 38; Pinocchio's ``data.f``).
     f_link (*B, L, 6): inertial force of each link ``M vd - [v .]^T M v - f_ext`` (eq. 13).
@@ -124,8 +124,8 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
             Pinocchio's ``fext``), or None.
 
     Returns:
-        :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``,
-        ``f_joint`` equals ``data.f``.
+        :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``
+        (``K^T f_joint + armature * qdd``), ``f_joint`` equals ``data.f``.
     """
     return centred_dynamics(model, q, qd, qdd, gravity, f_ext, centred=False)
 
@@ -140,7 +140,7 @@ def centred_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | N
     kin = kinematics(model, q, qd, qdd, base_acc, centred)
     f_link = link_forces(model, kin.v, kin.vd, f_ext)
     f_joint = joint_forces(model, kin, f_link)
-    tau = f_joint.flatten(-2) @ model.K_full                               # eq. 39
+    tau = f_joint.flatten(-2) @ model.K_full + model.armature * qdd       # eq. 39, rotors
     return Dynamics(tau, f_joint, f_link, kin)
 
 
@@ -150,15 +150,17 @@ def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
 
     ``v_k`` is the local twist of link k (eqs. 40-48) and ``M_k`` its spatial inertia
     (eq. 11); q (*B, nq) and qd (*B, nv) as in :func:`~torchcmtm.forward_kinematics`.
-    Equals Pinocchio's ``computeKineticEnergy``; differentiable by autograd in every input
-    and in the model's inertial parameters.
+    With rotor inertias, ``+ 1/2 sum_r armature_r psi_r^2``.  Equals Pinocchio's
+    ``computeKineticEnergy``; differentiable by autograd in every input and in the model's
+    inertial parameters.
     """
     if qd is None:
         raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
     q, qd, _, _ = as_state(model, q, qd)
     v = kinematics(model, q, qd, None, None).v
     m, h, Ibar = model.inertia_params()
-    return 0.5 * (v * inertia_apply(m, h, Ibar, v)).sum((-2, -1))
+    return 0.5 * ((v * inertia_apply(m, h, Ibar, v)).sum((-2, -1))
+                  + (model.armature * qd * qd).sum(-1))
 
 
 def potential_energy(model: Model, q: Tensor, gravity=GRAVITY) -> Tensor:

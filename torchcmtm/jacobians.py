@@ -341,6 +341,23 @@ def _pair_products(model: Model, rows: Sequence[int] | None, ell: Tensor, a: Ten
     return flat.unflatten(-1, (anc.shape[0], anc.shape[1]))
 
 
+def _with_armature(model: Model, r: Tensor | None, flat: Tensor, in_place: bool) -> Tensor:
+    """``flat`` (*B, n_r, 3 nv) torque rows with the rotor inertias ``d (armature_r psidot_r)
+    / d psidot_r = armature_r`` added to their own ``psidot`` columns (r: the DoFs of the
+    rows, None: all): n_r entries per sample, written into ``flat`` with ``in_place`` (an
+    output buffer without autograd), else a new tensor (autograd and ``torch.func``)."""
+    nv, n_r = model.nv, flat.shape[-2]
+    at = torch.arange(n_r, device=flat.device)
+    dofs = at if r is None else r
+    arm = model.armature.index_select(-1, dofs)
+    if in_place:
+        flat[..., at, dofs + 2 * nv] += arm
+        return flat
+    entries = at * (3 * nv) + 2 * nv + dofs
+    return flat.flatten(-2).index_add(-1, entries, arm.expand(flat.shape[:-2] + (n_r,))
+                                      ).unflatten(-1, flat.shape[-2:])
+
+
 def _pair_lists(model: Model, rows: Sequence[int] | None
                 ) -> tuple[list[int], list[int], list[int], list[int], list[int]]:
     """The related (row, column) pairs of :func:`_pair_products`, from the model's Python
@@ -902,7 +919,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         ell, Psi = _force_products(a, C, model.per_dof(x, -2))  # per DoF
         ell_r, a_r = (ell, a) if r is None else (ell.index_select(-2, r), a.index_select(-2, r))
-        jac = _split(_pair_products(model, dofs, ell_r, a_r, C, Psi, anc, desc, out))
+        flat = _pair_products(model, dofs, ell_r, a_r, C, Psi, anc, desc, out)
+        jac = _split(_with_armature(model, r, flat, in_place=out is not None))
         if coords == "q":
             jac = _to_q_coords(jac, coordinate_jet(model, q, qd, qdd))
         return jac
@@ -1000,7 +1018,8 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
 
 def _vjp_tangent(model: Model, wm: WorldMotion, f_ext: Tensor | None, grad: Tensor) -> Jacobian:
     """:func:`torque_vjp` in tangent coordinates from the world motion of the state (its
-    derivation there); grad (*B, nv), f_ext checked or None."""
+    derivation there), with the rotor inertias' ``grad * armature`` in the psidot part;
+    grad (*B, nv), f_ext checked or None."""
     x = _composite_sums(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
     H, f_joint = _force_blocks(x), x[..., 28:]
     shape = torch.broadcast_shapes(wm.a.shape[:-2], grad.shape[:-1])
@@ -1011,7 +1030,8 @@ def _vjp_tangent(model: Model, wm: WorldMotion, f_ext: Tensor | None, grad: Tens
     W = _vjp_weights(u, wm.nu, wm.sigma, wm.alpha - wm.varsigma,
                      force_cross_vec(f_joint, gam))                          # (*B, L, 6, 3)
     out = (wm.a[..., None, :] @ model.per_dof(W, -3))[..., 0, :]             # (*B, nv, 3)
-    return _split(out.mT.flatten(-2))
+    vjp = _split(out.mT.flatten(-2))
+    return vjp._replace(dqdd=vjp.dqdd + grad * model.armature)
 
 
 def _row_cross(v: Tensor, psi: Tensor) -> Tensor:

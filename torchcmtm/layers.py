@@ -65,7 +65,7 @@ from .kinematics import (
 )
 from .model import Frame, Model
 
-PARAMS = ("R_off", "p_off", "mass", "com", "inertia")
+PARAMS = ("R_off", "p_off", "mass", "com", "inertia", "armature")
 _LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
 
 
@@ -73,7 +73,8 @@ class ModelModule(nn.Module):
     """A :class:`~torchcmtm.Model` whose tensors are module buffers or Parameters.
 
     Buffers: ``axis (L, 3)``; the parameters ``R_off (*Bm, L, 3, 3)``, ``p_off (*Bm, L, 3)``,
-    ``mass (*Bm, L)``, ``com (*Bm, L, 3)``, ``inertia (*Bm, L, 3, 3)``; the limits
+    ``mass (*Bm, L)``, ``com (*Bm, L, 3)``, ``inertia (*Bm, L, 3, 3)``, ``armature (*Bm,
+    nv)``; the limits
     ``q_lower``, ``q_upper``, ``v_limit``, ``tau_limit (nv,)``; the named frames' placements
     ``frame_R (F, 3, 3)``, ``frame_p (F, 3)``.  The parameters named in ``learnable`` (some
     of :data:`PARAMS`) are :class:`~torch.nn.Parameter` s instead.  All are copies: the
@@ -130,7 +131,7 @@ class ModelModule(nn.Module):
                   for (n, link), R, p in zip(self._frames, self.frame_R, self.frame_p)}
         return Model(*self._structure, self.axis, self.R_off, self.p_off, self.mass, self.com,
                      self.inertia, frames, self.q_lower, self.q_upper, self.v_limit,
-                     self.tau_limit, self._continuous, self._name)
+                     self.tau_limit, self._continuous, self._name, self.armature)
 
     def extra_repr(self) -> str:
         return f"{self._name!r}, links={len(self._structure[0])}"
@@ -229,19 +230,18 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
     right Jacobian of :func:`~torchcmtm.coordinate_jet`), so those columns are chained.
     """
     def tangent(psi, psid):
-        if wrenches:
-            return joint_wrench_jacobian(model, q, psi, psid, gravity=gravity, f_ext=f_ext)
-        return torque_jacobian(model, q, psi, psid, gravity=gravity, f_ext=f_ext)
+        if not wrenches:
+            return torque_jacobian(model, q, psi, psid, gravity=gravity, f_ext=f_ext)
+        N = [n.flatten(-3, -2) for n in joint_wrench_jacobian(model, q, psi, psid,
+                                                              gravity=gravity, f_ext=f_ext)]
+        tau = [model.K_full.mT @ n for n in N]
+        tau[2] = tau[2] + torch.diag_embed(model.armature)                  # rotor inertias
+        return Jacobian(*(torch.cat(pair, dim=-2) for pair in zip(tau, N)))
 
     if coords == "tangent":
         jac = tangent(qd, qdd)
-        jac = jac._replace(dq=_theta_columns_to_q(model, q, jac.dq, n_rows=2 if wrenches else 1))
-    else:
-        jac = _q_coords_jacobian(model, tangent, q, qd, qdd, gravity, f_ext)
-    if not wrenches:
-        return list(jac)
-    return [torch.cat((model.K_full.mT @ n.flatten(-3, -2), n.flatten(-3, -2)), dim=-2)
-            for n in jac]
+        return list(jac._replace(dq=_theta_columns_to_q(model, q, jac.dq, n_rows=1)))
+    return list(_q_coords_jacobian(model, tangent, q, qd, qdd, gravity, f_ext))
 
 
 def _q_coords_jacobian(model: Model, tangent, q: Tensor, qdot: Tensor, qddot: Tensor,

@@ -53,7 +53,7 @@ from .spatial import (
     skew,
 )
 
-_PARAM_DIMS = {"R_off": 3, "p_off": 2, "mass": 1, "com": 2, "inertia": 3}
+_PARAM_DIMS = {"R_off": 3, "p_off": 2, "mass": 1, "com": 2, "inertia": 3, "armature": 1}
 
 
 class JointType(IntEnum):
@@ -223,6 +223,11 @@ class Model:
         mass (*Bm, L), com (*Bm, L, 3), inertia (*Bm, L, 3, 3): link inertia, the inertia
             tensor about the centre of mass in link axes (its symmetric part is used,
             :meth:`inertia_symmetric`).
+        armature (*Bm, nv): rotor inertia of each DoF (Pinocchio's ``armature``, zeros by
+            default): ``tau += armature * psidot`` and ``M += diag(armature)``, in the
+            inverse and forward dynamics, their Jacobians and the kinetic energy; not in the
+            rigid-body regressors, joint wrenches or centroidal quantities.  Set it with
+            :meth:`replace` (``model.replace(armature=...)``).
         frames: dict name -> :class:`Frame`.
         q_lower, q_upper, v_limit, tau_limit: (nv,) limits (+-inf where unknown).
         nq, nv: sizes of q and v (equal here).
@@ -252,6 +257,7 @@ class Model:
         tau_limit: Tensor | None = None,
         continuous: Sequence[bool] | None = None,
         name: str = "robot",
+        armature: Tensor | None = None,
     ):
         L = len(parents)
         if L == 0:
@@ -290,6 +296,14 @@ class Model:
         def unbounded(sign: float) -> Tensor:          # one tensor per limit: none aliases
             return torch.full((self.nv,), sign * math.inf, dtype=axis.dtype, device=axis.device)
 
+        if armature is not None and (not isinstance(armature, Tensor) or armature.ndim < 1
+                                     or armature.shape[-1] != self.nv):
+            got = tuple(armature.shape) if isinstance(armature, Tensor) else \
+                type(armature).__name__
+            raise ValueError(f"Model: armature must be a tensor of shape (*Bm, nv) = "
+                             f"(*Bm, {self.nv}), got {got}")
+        self.armature = torch.zeros(self.nv, dtype=axis.dtype, device=axis.device) \
+            if armature is None else armature
         self.q_lower = unbounded(-1.0) if q_lower is None else q_lower
         self.q_upper = unbounded(1.0) if q_upper is None else q_upper
         self.v_limit = unbounded(1.0) if v_limit is None else v_limit
@@ -420,9 +434,9 @@ class Model:
         return range(self.v_start[i], self.v_start[i] + self.link_nv[i])
 
     def parameters(self) -> dict[str, Tensor]:
-        """The differentiable parameters (offsets, inertias) by name."""
+        """The differentiable parameters (offsets, inertias, rotor inertias) by name."""
         return {"R_off": self.R_off, "p_off": self.p_off, "mass": self.mass, "com": self.com,
-                "inertia": self.inertia}
+                "inertia": self.inertia, "armature": self.armature}
 
     def replace(self, **params: Tensor) -> Model:
         """A copy with some parameters replaced (e.g. batched masses, tensors with grad)."""
@@ -488,7 +502,8 @@ class Model:
             fn("axis", self.axis), fn("R_off", self.R_off), fn("p_off", self.p_off),
             fn("mass", self.mass), fn("com", self.com), fn("inertia", self.inertia), frames,
             fn("limit", self.q_lower), fn("limit", self.q_upper), fn("limit", self.v_limit),
-            fn("limit", self.tau_limit), self.continuous, self.name)
+            fn("limit", self.tau_limit), self.continuous, self.name,
+            fn("armature", self.armature))
 
     def __repr__(self) -> str:
         types = ",".join(t.name[0] for t in self.joint_types)
@@ -597,10 +612,9 @@ class Model:
         BODY frames attached to each joint where Pinocchio has them; every other BODY,
         FIXED_JOINT and OP_FRAME frame becomes a named frame.
 
-        A :class:`Model` holds the rigid bodies only: a non-zero ``pin_model.armature``
-        (rotor inertia, Pinocchio's ``tau += armature * a``, ``M += diag(armature)``) is
-        not carried over, nor is ``pin_model.gravity`` (pass ``gravity=`` to the
-        functions); either raises a :class:`UserWarning` that says so.
+        ``pin_model.armature`` becomes :attr:`armature`.  ``pin_model.gravity`` is not part
+        of a :class:`Model` (the functions take ``gravity=``): a non-default one raises a
+        :class:`UserWarning` that says so.
         """
         import numpy as np
         import pinocchio as pin
@@ -697,13 +711,6 @@ class Model:
             x[huge] = np.copysign(np.inf, x[huge])
             return torch.tensor(x)
 
-        armature = np.array(pin_model.armature, dtype=np.float64)
-        if np.any(armature != 0):
-            warnings.warn(f"from_pinocchio: pin_model.armature is not carried over (a Model "
-                          f"has no rotor inertias; non-zero on {int(np.sum(armature != 0))} "
-                          f"of {armature.size} DoFs, max {armature.max():g}): add "
-                          "armature * qdd to the torques and diag(armature) to the mass "
-                          "matrix", UserWarning, stacklevel=caller_stacklevel())
         gravity = np.array(pin_model.gravity.vector, dtype=np.float64)
         if not np.array_equal(gravity, [0.0, 0.0, -9.81, 0.0, 0.0, 0.0]):
             warnings.warn(f"from_pinocchio: pin_model.gravity {gravity.tolist()} is not part "
@@ -711,7 +718,8 @@ class Model:
                           UserWarning, stacklevel=caller_stacklevel())
         return cls(names, link_names, parents, types, t64(axes), t64(Rs), t64(ps),
                    t64(masses), t64(coms), t64(inertias), frames, lim(lower), lim(upper),
-                   lim(vlim), lim(tlim), cont, name=pin_model.name or "robot")
+                   lim(vlim), lim(tlim), cont, name=pin_model.name or "robot",
+                   armature=t64(pin_model.armature))
 
 
 # --- argument checks of the builder (it runs once per model: values may be read) -------------

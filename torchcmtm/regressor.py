@@ -145,7 +145,9 @@ def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
     ``Y[r, 10k:10k+10] = a_r^T A_k^{-T} Phi(v_k, vd_k)`` if link k is link(r) or one of its
     descendants, else 0 (``a_r``: world axis of DoF r).  With ``pi =
     inertial_parameters(model)``, ``Y @ pi`` equals ``inverse_dynamics(model, q, qd,
-    qdd, gravity).tau``; Y equals Pinocchio's ``computeJointTorqueRegressor``.
+    qdd, gravity).tau`` less the rotor inertias' ``model.armature * qdd`` (the rigid
+    bodies' torques; to identify rotor inertias, append the columns ``diag(qdd)`` and use
+    :func:`base_columns`); Y equals Pinocchio's ``computeJointTorqueRegressor``.
 
     Args:
         model, q, qd, qdd, gravity: as :func:`~torchcmtm.inverse_dynamics` (no external

@@ -108,11 +108,13 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c
     zero = torch.zeros((), dtype=P.dtype, device=P.device)
     M = torch.where(model.anc_dof, P, zero) + torch.where(model.desc_dof, P.mT, zero)
-    return 0.5 * (M + M.mT)                  # exactly symmetric (blocks of multi-DoF joints)
+    # exactly symmetric (blocks of multi-DoF joints), with the rotor inertias on the diagonal
+    return 0.5 * (M + M.mT) + torch.diag_embed(model.armature)
 
 
 def mass_matrix(model: Model, q: Tensor) -> Tensor:
-    """Joint-space inertia matrix ``M(q) = d tau / d qdd`` (*B, nv, nv), symmetric.
+    """Joint-space inertia matrix ``M(q) = d tau / d qdd`` (*B, nv, nv), symmetric, with
+    ``diag(model.armature)``.
 
     ``M[r, c] = a_r^T M^^w a_c`` with world composite inertias (the ``M^`` of eqs. 97-98) and
     world joint axes (CRBA); only the link poses are computed.  Equals Pinocchio's ``crba``
