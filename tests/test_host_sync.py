@@ -101,6 +101,8 @@ def _cases(m):
                                                              rows=[m.joint_names[0], 2]),
         "joint_wrench_jacobian": lambda: tc.joint_wrench_jacobian(m, q, qd, qdd),
         "link_motion_jacobian": lambda: tc.link_motion_jacobian(m, q, qd, qdd, links=[1, 4]),
+        "frame_jacobian": lambda: (tc.frame_jacobian(m, frames, q, "world"),
+                                   tc.frame_jacobian(m, frames, q, "local", coords="q")),
         "frame_motion_jacobian": lambda: tc.frame_motion_jacobian(m, frames, q, qd, qdd),
         "classical_acceleration_jacobian": lambda: tc.classical_acceleration_jacobian(
             m, frames, q, qd, qdd, coords="q", gravity=(0.0, 0.0, -9.81)),

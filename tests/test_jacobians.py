@@ -26,6 +26,7 @@ from torchcmtm import (
     classical_acceleration_jacobian,
     composite_blocks,
     forward_kinematics,
+    frame_jacobian,
     frame_motion,
     frame_motion_jacobian,
     inverse_dynamics,
@@ -693,3 +694,56 @@ def test_frame_jacobian_matches_pinocchio_and_frames_on_the_world_are_zero():
         frame_motion_jacobian(model, ["nope"], q)
     with pytest.raises(TypeError, match="gravity"):          # checked for world frames too
         frame_motion_jacobian(model, "panda_link0", q, gravity="bad")
+
+
+PIN_REFERENCES = {"local": pin.ReferenceFrame.LOCAL, "world": pin.ReferenceFrame.WORLD,
+                  "local_world_aligned": pin.ReferenceFrame.LOCAL_WORLD_ALIGNED}
+
+
+@pytest.mark.parametrize("name", ["panda", "solo12", "talos_reduced", "floating_branched"])
+def test_frame_jacobian_matches_pinocchio_in_its_three_references(name):
+    """pin.getFrameJacobian in LOCAL, LOCAL_WORLD_ALIGNED and WORLD, for every frame (panda's
+    panda_link0 is on the world: zero); "local" is frame_motion_jacobian's pose block."""
+    if name in rb.TREES:
+        _, pm, model = rb.tree(name, seed=12)
+    else:
+        pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    frames = list(model.frames)
+    q = rb.random_state(model, 13, batch=(2,))[0]
+    for ref, pin_ref in PIN_REFERENCES.items():
+        J = frame_jacobian(model, frames, q, reference=ref)
+        assert J.shape == (2, len(frames), 6, model.nv)
+        for k in range(2):
+            data = pm.createData()
+            pin.computeJointJacobians(pm, data, rb.pin_config(model, q[k]))
+            pin.updateFramePlacements(pm, data)
+            want = np.stack([pin.getFrameJacobian(pm, data, pm.getFrameId(f), pin_ref)
+                             for f in frames])
+            close(J[k], want, 1e-14)
+    close(frame_jacobian(model, frames, q),
+          frame_motion_jacobian(model, frames, q).dq[..., :6, :], 1e-15)
+    if name == "panda":
+        assert not frame_jacobian(model, "panda_link0", q, "world").any()
+
+
+def test_frame_jacobian_in_q_coordinates_is_the_derivative_of_the_frame_position():
+    """coords="q": the local_world_aligned linear rows are jacrev of the world position of
+    the frame w.r.t. q (free root and spherical joints: rotation-vector entries)."""
+    _, _, model = rb.tree("floating_branched", seed=14)
+    frames = ["frame0", "l4"]
+    q = rb.random_state(model, 15)[0]
+
+    def positions(x):
+        return frame_motion(model, forward_kinematics(model, x), frames).p
+
+    want = torch.func.jacrev(positions)(q)                          # (F, 3, nq)
+    got = frame_jacobian(model, frames, q, "local_world_aligned", coords="q")
+    close(got[..., :3, :], want, 1e-13)
+    tangent = frame_jacobian(model, frames, q, "local_world_aligned")
+    assert not torch.allclose(tangent[..., :3, :], want)           # the columns differ
+    with pytest.raises(ValueError, match=r"reference must be one of \('local', "
+                                         r"'local_world_aligned', 'world'\), got 'LOCAL'"):
+        frame_jacobian(model, frames, q, "LOCAL")
+    with pytest.raises(ValueError, match="coords must be one of"):
+        frame_jacobian(model, frames, q, coords="euler")
+

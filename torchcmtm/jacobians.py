@@ -61,7 +61,9 @@ from .kinematics import (
     ancestor_sum,
     check_kinematics,
     frame_placements,
+    link_poses,
     subtree_sum,
+    world_axes,
     world_motion,
 )
 from .model import JointType, Model
@@ -91,6 +93,7 @@ from .spatial import (
 )
 
 COORDS = ("tangent", "q")
+REFERENCES = ("local", "local_world_aligned", "world")
 
 
 class Jacobian(NamedTuple):
@@ -721,6 +724,49 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     return _frame_motion(model, frames, q, qd, qdd, coords, gravity)[0]
 
 
+def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
+                   reference: str = "local", coords: str = "tangent") -> Tensor:
+    """Velocity Jacobian ``J_f (*B, F, 6, nv)`` of named frames: ``[v; w]_f = J_f psi``
+    (Pinocchio's ``getFrameJacobian``), in one of Pinocchio's ``reference`` frames:
+
+    * ``"local"``: the frame's local twist (the pose block of :func:`frame_motion_jacobian`);
+    * ``"local_world_aligned"``: the velocity of the frame's origin and the angular velocity,
+      world axes (``R_f`` times the local rows), the usual Jacobian of Cartesian control;
+    * ``"world"``: the spatial twist about the world origin, world axes.
+
+    Column r is the world axis ``a_r = A_{link(r)} K_r`` (the ``d theta`` column of eqs. 57,
+    59) where link(r) is the frame's link or one of its ancestors, and 0 elsewhere (frames on
+    the world: all 0), moved to the reference point and axes.  Only the link poses are
+    computed.  ``coords="q"``: columns w.r.t. the entries of q (``J_f J`` with the ``J`` of
+    :func:`coordinate_jet`), so that the ``local_world_aligned`` linear rows are ``d p_f /
+    dq``.
+    """
+    _check_coords(coords)
+    if reference not in REFERENCES:
+        raise ValueError(f"reference must be one of {REFERENCES}, got {reference!r}")
+    q, _, _, _ = as_state(model, q)
+    R, p, _, p_rel = link_poses(model, q, centred=True)    # about the first link's origin
+    Rf, pf, frame_links = frame_placements(model, frames)
+    dev = model.device
+    links = constant_tensor([max(k, 0) for k in frame_links], torch.long, dev)
+    on_link = constant_tensor([k >= 0 for k in frame_links], torch.bool, dev)
+    a = world_axes(model, R, p)                                         # (*B, nv, 6)
+    mask = model.ancestors.index_select(0, links)[:, model.dof_link] & on_link[:, None]
+    a = torch.where(mask[..., None], a[..., None, :, :], 0.0)          # (*B, F, nv, 6)
+    lin, ang = a[..., :3], a[..., 3:]
+    if reference == "world":               # v at the world origin: v_O - w x p_O
+        lin = lin - cross(ang, p_rel[..., None, None, 0, :].expand(ang.shape))
+    else:                                  # v at the frame's origin: v_O + w x p_f
+        Rl = R.index_select(-3, links)
+        p_f = p.index_select(-2, links) + (Rl @ pf[..., None])[..., 0]     # (*B, F, 3)
+        lin = lin + cross(ang, p_f[..., None, :].expand(ang.shape))
+        if reference == "local":
+            R_f = (Rl @ Rf).mT[..., None, :, :]                           # (*B, F, 1, 3, 3)
+            lin, ang = (R_f @ lin[..., None])[..., 0], (R_f @ ang[..., None])[..., 0]
+    J = torch.cat((lin, ang), dim=-1).mT                                # (*B, F, 6, nv)
+    return _theta_columns_to_q(model, q, J, n_rows=2) if coords == "q" else J
+
+
 def _frame_motion(model: Model, frames: Sequence[str] | str, q: Tensor, qd: Tensor | None,
                   qdd: Tensor | None, coords: str, gravity) -> tuple[Jacobian, Tensor]:
     """:func:`frame_motion_jacobian` and the frames' local twists ``v (*B, F, 6)``."""
@@ -1070,6 +1116,7 @@ __all__ = [
     "CoordinateJet",
     "link_motion_jacobian",
     "frame_motion_jacobian",
+    "frame_jacobian",
     "classical_acceleration_jacobian",
     "link_force_jacobian",
     "joint_wrench_jacobian",
