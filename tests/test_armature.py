@@ -93,6 +93,12 @@ def test_rows_chunks_vjp_and_parameter_batches():
           torch.diag(3 * model.armature), 1e-13)
     close(tc.torque_jacobian(many, q[:1], qd[:1], qdd[:1]).dqdd[2],
           tc.mass_matrix(many, q[:1])[2], 1e-13)
+    # vmap over the armature alone (the state and the mass matrix's terms are not batched)
+    arms = model.armature * scale
+    for fn in (lambda a: tc.mass_matrix(model.replace(armature=a), q[0]),
+               lambda a: tc.inverse_dynamics(model.replace(armature=a), q[0], qd[0], qdd[0]).tau,
+               lambda a: tc.torque_jacobian(model.replace(armature=a), q[0], qd[0], qdd[0]).dqdd):
+        close(torch.func.vmap(fn)(arms), torch.stack([fn(a) for a in arms]), 1e-14)
 
 
 @pytest.mark.parametrize("name", ["solo12", "floating_branched"])
@@ -140,6 +146,23 @@ def test_rollout_and_learnable_armature():
     robot = tc.ModelModule(model, learnable=("armature",))
     assert "armature" in robot.state_dict()
     close(robot.model().armature.detach(), model.armature, 0.0)
+
+
+def test_checkpoints_without_armature_load_with_zeros():
+    """A state_dict saved before models had rotor inertias (no "armature" key) loads
+    strictly into a module and into a layer, with zero armature; the caller's dict is not
+    changed."""
+    _, model = with_armature("ur5")
+    for make, key in ((lambda m: tc.ModelModule(m), "armature"),
+                      (lambda m: tc.InverseDynamics(m), "robot.armature")):
+        old = make(rb.torch_model("ur5")).state_dict()
+        del old[key]
+        keys = set(old)
+        target = make(model)
+        target.load_state_dict(old)
+        assert set(old) == keys
+        robot = target if isinstance(target, tc.ModelModule) else target.robot
+        assert torch.equal(robot.armature, torch.zeros(model.nv, dtype=F64))
 
 
 def test_regressors_and_wrenches_are_rigid_body_only():

@@ -150,8 +150,10 @@ def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
 
     ``v_k`` is the local twist of link k (eqs. 40-48) and ``M_k`` its spatial inertia
     (eq. 11); q (*B, nq) and qd (*B, nv) as in :func:`~torchcmtm.forward_kinematics`.
-    With rotor inertias, ``+ 1/2 sum_r armature_r psi_r^2``.  Equals Pinocchio's
-    ``computeKineticEnergy``; differentiable by autograd in every input and in the model's
+    With rotor inertias, ``+ 1/2 sum_r armature_r psi_r^2``, so that ``T = 1/2 psi^T M psi``
+    with :func:`~torchcmtm.mass_matrix`'s M.  Equals Pinocchio's ``computeKineticEnergy``
+    (pin 4.1 leaves out the armature of unaligned revolute joints there, though its ``rnea``
+    and ``crba`` include it); differentiable by autograd in every input and in the model's
     inertial parameters.
     """
     if qd is None:

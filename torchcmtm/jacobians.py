@@ -928,7 +928,8 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
                     qdd: Tensor | None = None, coords: str = "tangent",
                     rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY,
                     f_ext: Tensor | None = None, chunk_size: int | None = -1) -> Jacobian:
-    """``d tau / d(q, qd, qdd)`` = ``K^T N`` (eqs. 39, 78), each ``(*B, nv, nv)``.
+    """``d tau / d(q, qd, qdd)`` = ``K^T N`` (eqs. 39, 78), each ``(*B, nv, nv)``, with
+    ``diag(model.armature)`` in ``d tau / d psidot`` (rotor inertias).
 
     Equals ``jacfwd`` of ``inverse_dynamics(model, q, qd, qdd).tau`` w.r.t. the joint
     variations; in tangent coordinates it equals Pinocchio's ``computeRNEADerivatives``

@@ -125,6 +125,15 @@ class ModelModule(nn.Module):
         self.register_buffer("frame_p", torch.stack([f.p for f in fr]).to(**kw) if fr
                              else torch.zeros(0, 3, **kw))
 
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        """A checkpoint saved before models had rotor inertias has no ``armature``: it loads
+        with zeros, a :class:`~torchcmtm.Model`'s default (``state_dict`` is
+        ``load_state_dict``'s own copy)."""
+        state_dict.setdefault(prefix + "armature", torch.zeros_like(self.armature))
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+
     def model(self) -> Model:
         """The :class:`~torchcmtm.Model` around the module's current tensors (no copies)."""
         frames = {n: Frame(n, link, R, p)
@@ -225,9 +234,10 @@ def _state_jacobian(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Te
     """Derivatives of the outputs w.r.t. the input tensors q, qd, qdd: three (*B, rows, nv).
 
     Rows are ``tau`` (nv), then with ``wrenches`` the flattened ``f_joint`` (6 L):
-    ``[K^T N; N]`` (eqs. 39, 78).  With coords "tangent" the analytical Jacobians are w.r.t.
-    ``d theta``; the rotation-vector input varies it by ``d theta = J dq`` (the SE(3)/SO(3)
-    right Jacobian of :func:`~torchcmtm.coordinate_jet`), so those columns are chained.
+    ``[K^T N; N]`` (eqs. 39, 78), the torque rows with ``diag(armature)`` in the psidot
+    block.  With coords "tangent" the analytical Jacobians are w.r.t. ``d theta``; the
+    rotation-vector input varies it by ``d theta = J dq`` (the SE(3)/SO(3) right Jacobian of
+    :func:`~torchcmtm.coordinate_jet`), so those columns are chained.
     """
     def tangent(psi, psid):
         if not wrenches:

@@ -40,6 +40,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from ._batching import under_func_transform
 from ._checks import (
     _CHECK_FINITE,
     _tensor,
@@ -108,8 +109,11 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c
     zero = torch.zeros((), dtype=P.dtype, device=P.device)
     M = torch.where(model.anc_dof, P, zero) + torch.where(model.desc_dof, P.mT, zero)
-    # exactly symmetric (blocks of multi-DoF joints), with the rotor inertias on the diagonal
-    return 0.5 * (M + M.mT) + torch.diag_embed(model.armature)
+    M = 0.5 * (M + M.mT)                     # exactly symmetric (blocks of multi-DoF joints)
+    if torch.compiler.is_compiling() or under_func_transform():    # a vmapped armature alone
+        return M + torch.diag_embed(model.armature)                 # cannot go in place
+    M.diagonal(dim1=-2, dim2=-1).add_(model.armature)              # the rotor inertias
+    return M
 
 
 def mass_matrix(model: Model, q: Tensor) -> Tensor:
@@ -448,7 +452,8 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
 
 
 def difference(model: Model, q0: Tensor, q1: Tensor) -> Tensor:
-    """``q1 (-) q0``: the tangent vector v (v layout) with ``integrate(model, q0, v) = q1``.
+    """``q1 (-) q0``: the tangent vector v (v layout) with ``integrate(model, q0, v) = q1``
+    (for continuous joints modulo 2 pi: integrate does not wrap their angles).
 
     The inverse of :func:`integrate` (Pinocchio's ``difference``): revolute and prismatic
     joints subtract, continuous joints wrapped to the shorter way round, ``[-pi, pi)``; a
