@@ -94,6 +94,7 @@ def _cases(m):
                                                 frames),
         "classical_acceleration": lambda: tc.classical_acceleration(*tc.frame_motion(
             m, tc.forward_kinematics(m, q, qd, qdd), frames)[2:]),
+        "coriolis_matrix": lambda: tc.coriolis_matrix(m, q, qd),
         "energies": lambda: (tc.kinetic_energy(m, q, qd), tc.potential_energy(m, q),
                              tc.potential_energy(m, q, gravity=None)),
         "torque_jacobian": lambda: tc.torque_jacobian(m, q, qd, qdd),

@@ -37,6 +37,7 @@ from torchcmtm.jacobians import _jet_inverse
 from torchcmtm.layers import ModelModule
 from torchcmtm.simulation import (
     ForwardDynamics,
+    coriolis_matrix,
     difference,
     forward_dynamics,
     forward_dynamics_ad,
@@ -96,6 +97,48 @@ def test_mass_matrix_random_trees(name):
     ref = sym(pin.crba(pm, pm.createData(), rb.pin_config(built, q)))
     for model in (built, converted):
         close(mass_matrix(model, q), ref, 1e-14)
+
+
+@pytest.mark.parametrize("name", [*ROBOTS, *rb.TREES])
+def test_coriolis_matrix_matches_pinocchio_and_its_definitions(name):
+    """pin.computeCoriolisMatrix; C psi = the bias torques without gravity; dM/dt - 2 C is
+    skew-symmetric (dM/dt along q (+) t psi by jacfwd); for fixed bases without spherical
+    joints, the Christoffel form 1/2 d(C psi)/d psi of the torque Jacobian."""
+    if name in rb.TREES:
+        _, pm, model = rb.tree(name, seed=2)
+    else:
+        pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    q, qd, _ = rb.random_state(model, 3, batch=(2,))
+    C = coriolis_matrix(model, q, qd)
+    assert C.shape == (2, model.nv, model.nv)
+    for k in range(2):
+        close(C[k], pin.computeCoriolisMatrix(pm, pm.createData(), rb.pin_config(model, q[k]),
+                                              rb.np64(qd[k])), 1e-13)
+    close((C @ qd[..., None])[..., 0], inverse_dynamics(model, q, qd, gravity=None).tau, 1e-13)
+    Mdot = torch.func.vmap(lambda x, v: torch.func.jacfwd(
+        lambda t: mass_matrix(model, integrate(model, x, t * v)))(torch.zeros((), dtype=F64)))(
+        q, qd)
+    S = Mdot - 2 * C
+    close(S + S.mT, torch.zeros_like(S), 1e-12)
+    if all(t in (JointType.REVOLUTE, JointType.PRISMATIC) for t in model.joint_types):
+        half = 0.5 * torque_jacobian(model, q, qd, torch.zeros_like(qd), gravity=None).dqd
+        close(C, half, 1e-13)
+
+
+def test_coriolis_matrix_batches_armature_and_errors():
+    model = rb.torch_model("solo12")
+    q, qd, _ = rb.random_state(model, 4, batch=(3, 1))
+    qd = qd.expand(3, 2, -1) * torch.tensor([[1.0], [-2.0]], dtype=F64)
+    C = coriolis_matrix(model, q, qd)
+    assert C.shape == (3, 2, model.nv, model.nv)
+    close(C[1, 1], coriolis_matrix(model, q[1, 0], qd[1, 1]), 1e-15)
+    close(C[:, 1], -2 * C[:, 0], 1e-14)                          # linear in psi
+    rotors = model.replace(armature=torch.full((model.nv,), 0.3, dtype=F64))
+    close(coriolis_matrix(rotors, q, qd), C, 0.0)                # constant rotor inertias
+    with pytest.raises(TypeError, match=r"qd must be a tensor of joint velocities"):
+        coriolis_matrix(model, q, None)
+    with pytest.raises(ValueError, match=r"\bqd must have shape"):
+        coriolis_matrix(model, q, torch.zeros(5, dtype=F64))
 
 
 @pytest.mark.parametrize("with_fext", [False, True], ids=["no_fext", "fext"])

@@ -69,7 +69,7 @@ from .jacobians import (
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
+from .kinematics import Kinematics, kinematics, subtree_sum, world_axes, world_motion
 from .layers import (
     PARAMS,
     ModelModule,
@@ -83,7 +83,11 @@ from .layers import (
 )
 from .model import JointType, Model
 from .spatial import (
+    cross_motion,
+    force_cross,
     inertia_apply,
+    inertia_matrix_from_params,
+    motion_cross,
     so3_exp,
     so3_log,
     so3_right_jacobian,
@@ -127,6 +131,40 @@ def mass_matrix(model: Model, q: Tensor) -> Tensor:
     q, _, _, _ = as_state(model, q)
     return mass_matrix_from_kinematics(model, kinematics(model, q, None, None, None,
                                                           centred=True))
+
+
+def coriolis_matrix(model: Model, q: Tensor, qd: Tensor) -> Tensor:
+    """Coriolis matrix ``C(q, psi)`` (*B, nv, nv): ``C psi`` is the velocity part of the bias
+    torques, ``inverse_dynamics(model, q, qd, gravity=None).tau``, and ``dM/dt - 2 C`` is
+    skew-symmetric (Pinocchio's ``computeCoriolisMatrix``; for fixed bases with revolute and
+    prismatic joints it is the Christoffel form ``1/2 d(C psi)/d psi``).
+
+    With world inertias ``I_k = A_k^{-T} M_k A_k^{-1}`` and twists ``nu_k`` (about the first
+    link's origin), world axes ``a_r`` and their rates ``adot_r = [nu_{link(r)} .] a_r``,
+    ``C = sum_k J_k^T (I_k Jdot_k + B_k J_k)`` (Echeandia and Wensing's factorisation) with
+    ``B_k = 1/2 ([nu .]* I - I [nu .] + (I nu) xbar)``, ``[nu .]* = -[nu .]^T`` and
+    ``(f xbar) v = [v .]* f = -[f .] v`` (eq. 16).  Summed in the CRBA way over subtrees
+    (``I^``, ``B^``): ``C[r, c] = (I^_j a_r) . adot_c + (B^_j^T a_r) . a_c`` if link(c) is
+    link(r) = j or one of its ancestors, ``a_r . (I^_k adot_c + B^_k a_c)`` if link(c) = k
+    is a descendant, else 0.  Rotor inertias (constant) add nothing.  q (*B, nq), qd (*B, nv).
+    """
+    if qd is None:
+        raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
+    q, qd, _, _ = as_state(model, q, qd)
+    wm = world_motion(model, q, qd, torch.zeros_like(qd), None)
+    Iw = inertia_matrix_from_params(*world_inertias(model, wm.R, wm.p))    # (*B, L, 6, 6)
+    nu = wm.nu.expand(Iw.shape[:-2] + (6,))
+    X = motion_cross(nu)
+    B = -0.5 * (X.mT @ Iw + Iw @ X + force_cross((Iw @ nu[..., None])[..., 0]))
+    sums = model.per_dof(subtree_sum(model, torch.cat((Iw, B), dim=-1).flatten(-2), -2), -2)
+    Ih, Bh = sums.unflatten(-1, (6, 12)).split(6, dim=-1)                  # (*B, nv, 6, 6)
+    a = wm.a
+    adot = cross_motion(model.per_dof(nu, -2), a)
+    u, w = (Ih @ a[..., None])[..., 0], (Bh.mT @ a[..., None])[..., 0]
+    P_anc = u @ adot.mT + w @ a.mT                   # deeper link: the row's
+    P_desc = a @ ((Ih @ adot[..., None]) + Bh @ a[..., None])[..., 0].mT  # the column's
+    zero = torch.zeros((), dtype=a.dtype, device=a.device)
+    return torch.where(model.anc_dof, P_anc, zero) + torch.where(model.desc_dof, P_desc, zero)
 
 
 # --- forward dynamics ----------------------------------------------------------------------
@@ -643,6 +681,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
 
 __all__ = [
     "mass_matrix",
+    "coriolis_matrix",
     "forward_dynamics",
     "ForwardDynamicsDerivatives",
     "forward_dynamics_derivatives",
