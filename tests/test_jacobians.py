@@ -740,6 +740,8 @@ def test_frame_jacobian_in_q_coordinates_is_the_derivative_of_the_frame_position
     got = frame_jacobian(model, frames, q, "local_world_aligned", coords="q")
     close(got[..., :3, :], want, 1e-13)
     tangent = frame_jacobian(model, frames, q, "local_world_aligned")
+    robots = model.replace(mass=model.mass * torch.tensor([[1.0], [2.0]], dtype=F64))
+    assert frame_jacobian(robots, frames, q).shape == (2, 2, 6, model.nv)   # batch of robots
     assert not torch.allclose(tangent[..., :3, :], want)           # the columns differ
     with pytest.raises(ValueError, match=r"reference must be one of \('local', "
                                          r"'local_world_aligned', 'world'\), got 'LOCAL'"):

@@ -135,6 +135,14 @@ def test_coriolis_matrix_batches_armature_and_errors():
     close(C[:, 1], -2 * C[:, 0], 1e-14)                          # linear in psi
     rotors = model.replace(armature=torch.full((model.nv,), 0.3, dtype=F64))
     close(coriolis_matrix(rotors, q, qd), C, 0.0)                # constant rotor inertias
+    # a batch of robots (masses, or rotor inertias alone) with one state
+    scale = torch.tensor([[1.0], [2.0], [0.5], [3.0]], dtype=F64)
+    heavy = model.replace(mass=model.mass * scale)
+    Cm = coriolis_matrix(heavy, q[0, 0], qd[0, 0])
+    assert Cm.shape == (4, model.nv, model.nv)
+    close(Cm[1], coriolis_matrix(model.replace(mass=model.mass * 2), q[0, 0], qd[0, 0]), 1e-15)
+    assert coriolis_matrix(model.replace(armature=model.armature + scale), q[0, 0],
+                           qd[0, 0]).shape == (4, model.nv, model.nv)
     with pytest.raises(TypeError, match=r"qd must be a tensor of joint velocities"):
         coriolis_matrix(model, q, None)
     with pytest.raises(ValueError, match=r"\bqd must have shape"):

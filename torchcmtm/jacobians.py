@@ -744,7 +744,8 @@ def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     _check_coords(coords)
     if reference not in REFERENCES:
         raise ValueError(f"reference must be one of {REFERENCES}, got {reference!r}")
-    q, _, _, _ = as_state(model, q)
+    q, _, _, batch = as_state(model, q)                      # with the parameters' batch
+    q = q.expand(batch + q.shape[-1:])
     R, p, _, p_rel = link_poses(model, q, centred=True)    # about the first link's origin
     Rf, pf, frame_links = frame_placements(model, frames)
     dev = model.device

@@ -150,7 +150,8 @@ def coriolis_matrix(model: Model, q: Tensor, qd: Tensor) -> Tensor:
     """
     if qd is None:
         raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
-    q, qd, _, _ = as_state(model, q, qd)
+    q, qd, _, batch = as_state(model, q, qd)                  # with the parameters' batch
+    q, qd = q.expand(batch + q.shape[-1:]), qd.expand(batch + qd.shape[-1:])
     wm = world_motion(model, q, qd, torch.zeros_like(qd), None)
     Iw = inertia_matrix_from_params(*world_inertias(model, wm.R, wm.p))    # (*B, L, 6, 6)
     nu = wm.nu.expand(Iw.shape[:-2] + (6,))
