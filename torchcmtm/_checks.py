@@ -233,6 +233,13 @@ def as_vector(name: str, x, model, n: int) -> Tensor:
     return _tensor(name, x, model, n)
 
 
+def check_given(name: str, x, shape: str) -> None:
+    """TypeError for an argument ``x`` that is None where a tensor ``shape`` is required
+    (``as_state`` would read a missing velocity as zeros)."""
+    if x is None:
+        raise TypeError(f"{name} must be a tensor {shape}, got None")
+
+
 def check_broadcast(name: str, shape: torch.Size, batch: torch.Size) -> None:
     """ValueError unless the batch shape ``shape`` of argument ``name`` broadcasts with the
     state's batch shape ``batch`` (shapes only: no tensor data is read)."""

@@ -51,7 +51,7 @@ import torch
 from torch import Tensor
 
 from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
-from .dynamics import world_inertias
+from .dynamics import link_coms, world_inertias
 from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .model import Model
@@ -201,10 +201,8 @@ def center_of_mass(model: Model, q: Tensor) -> Tensor:
     """Centre of mass ``c = sum_k m_k (p_k + R_k c_k) / sum_k m_k`` (*B, 3), world frame."""
     q, _, _, _ = as_state(model, q)
     _check_total_mass(model)
-    kin = kinematics(model, q, None, None, None)
-    ck = kin.p + (kin.R @ model.com[..., None])[..., 0]
     m = model.mass
-    return (m[..., None] * ck).sum(-2) / m.sum(-1)[..., None]
+    return (m[..., None] * link_coms(model, q)).sum(-2) / m.sum(-1)[..., None]
 
 
 def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:

@@ -11,8 +11,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_state, check_broadcast, check_values
-from .kinematics import Kinematics, base_acceleration, from_levels, kinematics, to_levels
+from ._checks import as_state, check_broadcast, check_given, check_values
+from .kinematics import (
+    Kinematics,
+    base_acceleration,
+    from_levels,
+    kinematics,
+    link_poses,
+    to_levels,
+)
 from .model import Model
 from .spatial import A_invT_vec, cross_motion_T, inertia_apply, inertia_transform
 
@@ -127,11 +134,11 @@ def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
         :class:`Dynamics`: ``tau`` equals ``pinocchio.rnea(model, data, q, v, a, fext)``
         (``K^T f_joint + armature * qdd``), ``f_joint`` equals ``data.f``.
     """
-    return centred_dynamics(model, q, qd, qdd, gravity, f_ext, centred=False)
+    return _inverse_dynamics(model, q, qd, qdd, gravity, f_ext, centred=False)
 
 
-def centred_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, gravity,
-                     f_ext: Tensor | None, centred: bool = True) -> Dynamics:
+def _inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, gravity,
+                      f_ext: Tensor | None, centred: bool) -> Dynamics:
     """:func:`inverse_dynamics`, whose ``kin.p`` is, with ``centred``, relative to the first
     link's origin (:func:`~torchcmtm.kinematics.link_poses`): for the world-frame algorithms
     that start from its poses (the recursion itself is local and the same)."""
@@ -156,8 +163,7 @@ def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
     and ``crba`` include it); differentiable by autograd in every input and in the model's
     inertial parameters.
     """
-    if qd is None:
-        raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
+    check_given("qd", qd, "of joint velocities (*B, nv)")
     q, qd, _, _ = as_state(model, q, qd)
     v = kinematics(model, q, qd, None, None).v
     m, h, Ibar = model.inertia_params()
@@ -177,13 +183,20 @@ def potential_energy(model: Model, q: Tensor, gravity=GRAVITY) -> Tensor:
     """
     q, _, _, batch = as_state(model, q)
     base_acc = base_acceleration(model, gravity, batch)
-    kin = kinematics(model, q, None, None, None)
+    c = link_coms(model, q)                                                # (*B, L, 3)
     if base_acc is None:
-        return torch.zeros(torch.broadcast_shapes(batch, kin.p.shape[:-2]),
-                           dtype=model.dtype, device=model.device)
-    c = kin.p + (kin.R @ model.com[..., None])[..., 0]                    # (*B, L, 3)
+        return torch.zeros(torch.broadcast_shapes(batch, c.shape[:-2]), dtype=model.dtype,
+                           device=model.device)
     return (model.mass * (c @ base_acc[..., :3, None])[..., 0]).sum(-1)  # -g = base_acc[:3]
 
 
+def link_coms(model: Model, q: Tensor) -> Tensor:
+    """World centre of mass of every link, ``c_k = p_k + R_k com_k`` (*B, L, 3), from the
+    pose chain alone (:func:`~torchcmtm.kinematics.link_poses`); q (*B, nq), checked by the
+    caller."""
+    R, p, _, _ = link_poses(model, q)
+    return p + (R @ model.com[..., None])[..., 0]
+
+
 __all__ = ["Dynamics", "inverse_dynamics", "kinetic_energy", "potential_energy", "link_forces",
-           "joint_forces", "world_inertias", "check_loads", "centred_dynamics", "GRAVITY"]
+           "joint_forces", "world_inertias", "check_loads", "GRAVITY"]

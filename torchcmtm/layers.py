@@ -36,7 +36,7 @@ from ._checks import (
     check_model,
     index_list,
 )
-from .dynamics import GRAVITY, centred_dynamics, check_f_ext, check_loads, inverse_dynamics
+from .dynamics import GRAVITY, _inverse_dynamics, check_f_ext, check_loads, inverse_dynamics
 from .jacobians import (
     COORDS,
     Jacobian,
@@ -321,7 +321,7 @@ def _torques_and_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Te
     first order gives ``psi``, ``psidot`` as :func:`~torchcmtm.velocity_from_qdot` does)."""
     groups = _rate_jets(model, q, qd, qdd) if coords == "q" else []
     psi, psid = _velocities(qd, qdd, groups)
-    dyn = centred_dynamics(model, q, psi, psid, gravity, f_ext)
+    dyn = _inverse_dynamics(model, q, psi, psid, gravity, f_ext, centred=True)
     extra = (psi, psid, *_jet_tensors(groups)) if groups else ()
     return (dyn.tau, dyn.kin.R, dyn.kin.p, *extra)
 

@@ -47,12 +47,13 @@ from ._checks import (
     as_state,
     check_broadcast,
     check_flag,
+    check_given,
     check_model,
     constant_tensor,
 )
 from .dynamics import (
     GRAVITY,
-    centred_dynamics,
+    _inverse_dynamics,
     check_f_ext,
     check_loads,
     inverse_dynamics,
@@ -60,6 +61,7 @@ from .dynamics import (
 )
 from .jacobians import (
     COORDS,
+    _composite,
     _coordinate_jet,
     _jet_groups,
     _jet_inverse,
@@ -84,10 +86,7 @@ from .layers import (
 from .model import JointType, Model
 from .spatial import (
     cross_motion,
-    force_cross,
     inertia_apply,
-    inertia_matrix_from_params,
-    motion_cross,
     so3_exp,
     so3_log,
     so3_right_jacobian,
@@ -102,13 +101,12 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     ``kin.p`` relative to the first link's origin (``centred=True`` of
     :func:`~torchcmtm.kinematics.kinematics`), or to any fixed point: the result does not
     depend on it, but about a distant one its terms would lose digits."""
-    p = kin.p
-    m, h, Ibar = world_inertias(model, kin.R, p)
+    m, h, Ibar = world_inertias(model, kin.R, kin.p)
     packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
     packed = model.per_dof(packed, -2)
     mh, hh = packed[..., 0], packed[..., 1:4]
     Ih = packed[..., 4:].unflatten(-1, (3, 3))
-    a = world_axes(model, kin.R, p)
+    a = world_axes(model, kin.R, kin.p)
     F = inertia_apply(mh, hh, Ih, a)                                 # M^^w_{link(r)} a_r
     P = F @ a.mT                                                     # P[r, c] = F_r . a_c
     zero = torch.zeros((), dtype=P.dtype, device=P.device)
@@ -139,31 +137,31 @@ def coriolis_matrix(model: Model, q: Tensor, qd: Tensor) -> Tensor:
     skew-symmetric (Pinocchio's ``computeCoriolisMatrix``; for fixed bases with revolute and
     prismatic joints it is the Christoffel form ``1/2 d(C psi)/d psi``).
 
-    With world inertias ``I_k = A_k^{-T} M_k A_k^{-1}`` and twists ``nu_k`` (about the first
+    With world inertias ``M^w_k = A_k^{-T} M_k A_k^{-1}`` and twists ``nu_k`` (about the first
     link's origin), world axes ``a_r`` and their rates ``adot_r = [nu_{link(r)} .] a_r``,
-    ``C = sum_k J_k^T (I_k Jdot_k + B_k J_k)`` (Echeandia and Wensing's factorisation) with
-    ``B_k = 1/2 ([nu .]* I - I [nu .] + (I nu) xbar)``, ``[nu .]* = -[nu .]^T`` and
-    ``(f xbar) v = [v .]* f = -[f .] v`` (eq. 16).  Summed in the CRBA way over subtrees
-    (``I^``, ``B^``): ``C[r, c] = (I^_j a_r) . adot_c + (B^_j^T a_r) . a_c`` if link(c) is
-    link(r) = j or one of its ancestors, ``a_r . (I^_k adot_c + B^_k a_c)`` if link(c) = k
-    is a descendant, else 0.  Rotor inertias (constant) add nothing.  q (*B, nq), qd (*B, nv).
+    ``C = sum_k J_k^T (M^w_k Jdot_k + B_k J_k)`` (Echeandia and Wensing's factorisation)
+    with ``B_k = 1/2 ([nu .]* M^w - M^w [nu .] + (M^w nu) xbar)``, ``[nu .]* = -[nu .]^T``
+    and ``(f xbar) v = [v .]* f = -[f .] v`` (eq. 16): ``B_k = G^w_k / 2``, half the force
+    block ``G^w = D^w - M^w [nu .]`` of eq. 62.  Summed in the CRBA way, the subtree sums
+    are the composite blocks ``M^``, ``G^`` of the torque Jacobian (eqs. 97-98,
+    :func:`~torchcmtm.jacobians._composite`): ``C[r, c] = (M^_j a_r) . adot_c + (G^_j^T a_r) .
+    a_c / 2`` if link(c) is link(r) = j or one of its ancestors, ``a_r . (M^_k adot_c + G^_k
+    a_c / 2)`` if link(c) = k is a descendant, else 0.  Rotor inertias (constant) add
+    nothing.  q (*B, nq), qd (*B, nv).
     """
-    if qd is None:
-        raise TypeError("qd must be a tensor of joint velocities (*B, nv), got None")
+    check_given("qd", qd, "of joint velocities (*B, nv)")
     q, qd, _, batch = as_state(model, q, qd)                  # with the parameters' batch
     q, qd = q.expand(batch + q.shape[-1:]), qd.expand(batch + qd.shape[-1:])
     wm = world_motion(model, q, qd, torch.zeros_like(qd), None)
-    Iw = inertia_matrix_from_params(*world_inertias(model, wm.R, wm.p))    # (*B, L, 6, 6)
-    nu = wm.nu.expand(Iw.shape[:-2] + (6,))
-    X = motion_cross(nu)
-    B = -0.5 * (X.mT @ Iw + Iw @ X + force_cross((Iw @ nu[..., None])[..., 0]))
-    sums = model.per_dof(subtree_sum(model, torch.cat((Iw, B), dim=-1).flatten(-2), -2), -2)
-    Ih, Bh = sums.unflatten(-1, (6, 12)).split(6, dim=-1)                  # (*B, nv, 6, 6)
+    H = model.per_dof(_composite(model, wm.R, wm.p, wm.nu)[0], -3)   # (*B, nv, 6, 9)
+    Mh, Gr = 0.5 * H[..., 3:], H[..., :3]        # M^ and the right half of G^ (its left is 0)
     a = wm.a
-    adot = cross_motion(model.per_dof(nu, -2), a)
-    u, w = (Ih @ a[..., None])[..., 0], (Bh.mT @ a[..., None])[..., 0]
-    P_anc = u @ adot.mT + w @ a.mT                   # deeper link: the row's
-    P_desc = a @ ((Ih @ adot[..., None]) + Bh @ a[..., None])[..., 0].mT  # the column's
+    adot = cross_motion(model.per_dof(wm.nu, -2), a)
+    u = (Mh @ a[..., None])[..., 0]
+    w = 0.5 * (Gr.mT @ a[..., None])[..., 0]                    # G^T a / 2: its angular half
+    P_anc = u @ adot.mT + w @ a[..., 3:].mT                     # deeper link: the row's
+    y = (Mh @ adot[..., None] + 0.5 * Gr @ a[..., 3:, None])[..., 0]
+    P_desc = a @ y.mT                                           # deeper link: the column's
     zero = torch.zeros((), dtype=a.dtype, device=a.device)
     return torch.where(model.anc_dof, P_anc, zero) + torch.where(model.desc_dof, P_desc, zero)
 
@@ -195,7 +193,7 @@ def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
     tau = _as_tau(model, tau, batch)
     # against the torques' batch too (the inverse dynamics sees the state's alone)
     check_loads(model, gravity, f_ext, torch.broadcast_shapes(batch, tau.shape[:-1]))
-    dyn = centred_dynamics(model, q, qd, None, gravity, f_ext)       # bias b = ID(q, qd, 0)
+    dyn = _inverse_dynamics(model, q, qd, None, gravity, f_ext, centred=True)  # b = ID(q, qd, 0)
     # cholesky_ex: no host synchronisation; a failed factorisation turns the result to NaN
     chol, info = torch.linalg.cholesky_ex(mass_matrix_from_kinematics(model, dyn.kin))
     chol = torch.where((info == 0)[..., None, None], chol, torch.nan)
