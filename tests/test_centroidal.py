@@ -167,3 +167,23 @@ def test_batch_shapes_and_float32():
     assert torch.isfinite(d32.dhdot.dq).all()
     with pytest.raises(ValueError, match="coords"):
         centroidal_derivatives(model, q, coords="world")
+
+
+@pytest.mark.parametrize("state_batch", [(2,), (3,), (0,)])
+def test_q_coordinates_of_a_batch_of_robots(state_batch):
+    """A batch of robots (2, 1) in front of a state batch: the jet map of q had the state's
+    batch alone and met the Jacobian's (2, *state_batch) dims misaligned (silently wrong
+    for a state batch (2,), an error for (3,)).  Each robot must equal the robot alone."""
+    model = rb.torch_model("solo12")
+    scale = torch.tensor([[1.0], [1.7]], dtype=F64)[:, None]          # (2, 1, 1)
+    robots = model.replace(mass=model.mass * scale)                   # param batch (2, 1)
+    q, qd, qdd = rb.random_state(model, 9, batch=state_batch)
+    J = com_jacobian(robots, q, coords="q")
+    d = centroidal_derivatives(robots, q, qd, qdd, coords="q")
+    assert J.shape == (2,) + state_batch + (3, model.nv)
+    for k in range(2):
+        one = model.replace(mass=model.mass * scale[k, 0])
+        close(J[k], com_jacobian(one, q, coords="q"), 1e-14)
+        d1 = centroidal_derivatives(one, q, qd, qdd, coords="q")
+        for a, b in zip((*d.dh, *d.dhdot), (*d1.dh, *d1.dhdot)):
+            close(a[k], b, 1e-14)

@@ -338,9 +338,19 @@ def test_model_argument_must_be_a_model():
     model = mixed_tree()
     q, qd, qdd = random_state(model, seed=6)
     module = tc.layers.ModelModule(model)
+    kin = tc.forward_kinematics(model, q, qd, qdd)
+    frame = next(iter(model.frames))
     for fn in (tc.forward_kinematics, tc.inverse_dynamics, tc.torque_jacobian,
                tc.mass_matrix, tc.center_of_mass,
-               lambda m, q: tc.coordinate_jet(m, q, qd, qdd)):
+               lambda m, q: tc.coordinate_jet(m, q, qd, qdd),
+               # these read the model before their state checks (an AttributeError)
+               lambda m, q: tc.frame_motion(m, kin, frame),
+               lambda m, q: tc.frame_motion_jacobian(m, frame, q),
+               lambda m, q: tc.classical_acceleration_jacobian(m, frame, q),
+               lambda m, q: tc.composite_blocks(m, kin),
+               lambda m, q: tc.forward_dynamics(m, q, qd, qdd),
+               lambda m, q: tc.forward_dynamics_derivatives(m, q, qd, qdd),
+               lambda m, q: tc.simulation.mass_matrix_from_kinematics(m, kin)):
         with pytest.raises(TypeError, match=r"got ModelModule; call module\.model\(\)"):
             fn(module, q)
         with pytest.raises(TypeError, match="model must be a torchcmtm.Model, got NoneType"):
@@ -430,6 +440,22 @@ def test_coordinate_jet_checks_its_state():
     q[0, 0] = float("nan")
     with tc.check_finite(), pytest.raises(ValueError, match="q contains NaN"):
         tc.coordinate_jet(model, q, qd, qdd)
+
+
+@pytest.mark.parametrize("multi_dof", [True, False])
+def test_velocity_from_qdot_returns_new_tensors(multi_dof):
+    """Without spherical or free joints nothing is converted: the results were the callers'
+    rates themselves (broadcast views), so writing into them changed the caller's tensors."""
+    model = mixed_tree() if multi_dof else torch_model("ur5")
+    q, qdot, qddot = random_state(model, seed=8, batch=(3,))
+    qdot_row, before = qdot[0], qdot.clone()                        # one row, broadcast
+    qd, qdd = tc.velocity_from_qdot(model, q, qdot_row, qddot)
+    assert qd.shape == qdd.shape == (3, model.nv)
+    for out, given in ((qd, qdot), (qdd, qddot)):
+        assert out.untyped_storage().data_ptr() != given.untyped_storage().data_ptr()
+    qd.mul_(2)
+    qdd.mul_(2)
+    assert torch.equal(qdot, before)
 
 
 def test_gravity_f_ext_and_grad_batches_are_checked():

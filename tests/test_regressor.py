@@ -176,6 +176,22 @@ def test_batch_shapes_and_float32():
     assert inertial_parameters(scaled).shape == (2, 10 * model.n_links)
 
 
+@pytest.mark.parametrize("field", ["mass", "com", "inertia"])
+def test_inertial_parameters_of_one_batched_parameter(field):
+    """A batch of robots in which one parameter alone carries the batch (it failed in
+    torch.cat for com or inertia): each robot's pi is that of the robot on its own."""
+    model = rb.torch_model("panda")
+    scale = torch.tensor([1.0, 1.5], dtype=F64)
+    value = getattr(model, field)
+    batched = value * scale.reshape((2,) + (1,) * value.ndim)
+    robots = model.replace(**{field: batched})
+    pi = inertial_parameters(robots)
+    assert pi.shape == (2, 10 * model.n_links)
+    for k in range(2):
+        one = inertial_parameters(model.replace(**{field: batched[k]}))
+        assert torch.equal(pi[k], one)
+
+
 def test_rotated_link_regressor_is_equivariant():
     """The world block A^{-T} Phi(v, vd) pi is frame independent: rotating the body and its
     motion together rotates the force (a check on the 6x10 block's structure)."""

@@ -212,10 +212,11 @@ def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:
     ``coords="tangent"``: w.r.t. d theta (Pinocchio's); ``"q"``: w.r.t. the coordinates q.
     """
     _check_coords(coords)
-    q, _, _, _ = as_state(model, q)
+    q, _, _, batch = as_state(model, q)
     cen = centroidal_momentum(model, q)
     J = cen.A[..., :3, :] / cen.mass[..., None, None]
     if coords == "q":
+        q = q.expand(batch + q.shape[-1:])                   # the jet has J's batch dims
         zero = torch.zeros_like(q)
         J = _to_q_coords(Jacobian(J, torch.zeros_like(J), torch.zeros_like(J)),
                          coordinate_jet(model, q, zero, zero)).dq
@@ -244,7 +245,7 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
         (*B, 6, nv).
     """
     _check_coords(coords)
-    q, qd, qdd, _ = as_state(model, q, qd, qdd)
+    q, qd, qdd, batch = as_state(model, q, qd, qdd)
     P = _parts(model, q, qd, qdd, derivatives=True)
     cen, a = P.centroidal, P.a
     L = model.n_links                                                # a root's parent: row L
@@ -274,7 +275,7 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     dh = Jacobian(dh_q, A_G, torch.zeros_like(A_G))
     dhdot = Jacobian(dhd_q, _shift(c, dhd_psi.mT), A_G)
     if coords == "q":
-        jet = coordinate_jet(model, q, qd, qdd)
+        jet = coordinate_jet(model, *(x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd)))
         dh, dhdot = _to_q_coords(dh, jet), _to_q_coords(dhdot, jet)
     return CentroidalDerivatives(cen, dh, dhdot)
 

@@ -640,12 +640,16 @@ def velocity_from_qdot(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor
 
     For spherical joints ``psi = J_r(q) qdot``, ``psidot = J_r qddot + Jd_r qdot``
     (docs/equations.md sec. 6); for a free root ``psi = [R^T pdot; J_r rdot]`` and its derivative;
-    revolute and prismatic joints are unchanged.  q, qdot, qddot (*B, nq) -> (*B, nv) twice.
+    revolute and prismatic joints are unchanged.  q, qdot, qddot (*B, nq) -> (*B, nv) twice,
+    new tensors (never views of the inputs).
     """
     q, qdot, qddot, _ = as_state(model, q, qdot, qddot, names=("q", "qdot", "qddot"))
     batch = torch.broadcast_shapes(q.shape[:-1], qdot.shape[:-1], qddot.shape[:-1])
     q, qdot, qddot = (x.expand(batch + x.shape[-1:]) for x in (q, qdot, qddot))
-    return _velocities(qdot, qddot, _rate_jets(model, q, qdot, qddot, second=False))
+    groups = _rate_jets(model, q, qdot, qddot, second=False)
+    if not groups:                                   # nothing replaced: copies, not views
+        return qdot.clone(), qddot.clone()
+    return _velocities(qdot, qddot, groups)
 
 
 def _velocities(qdot: Tensor, qddot: Tensor, groups: list[_JetGroup]) -> tuple[Tensor, Tensor]:

@@ -17,7 +17,14 @@ import torch
 from torch import Tensor
 
 from ._batching import under_func_transform
-from ._checks import as_state, as_vector, check_broadcast, check_floating, constant_tensor
+from ._checks import (
+    as_state,
+    as_vector,
+    check_broadcast,
+    check_floating,
+    check_model,
+    constant_tensor,
+)
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross, cross_motion, mm, rot, skew, so3_exp
 
@@ -358,7 +365,8 @@ def frame_names(model: Model, frames: Sequence[str] | str) -> tuple[str, ...]:
 
 def check_kinematics(model: Model, kin) -> None:
     """TypeError unless ``kin`` is a :class:`Kinematics`, ValueError unless of ``model``'s
-    links (its link count, dtype and device)."""
+    links (its link count, dtype and device); TypeError unless ``model`` is a Model."""
+    check_model(model)
     if not isinstance(kin, Kinematics):
         raise TypeError(f"kin must be the Kinematics of forward_kinematics, got "
                         f"{type(kin).__name__}")
@@ -374,6 +382,7 @@ def frame_placements(model: Model, frames: Sequence[str] | str
     """The named frames' placements in their links, ``R_f (F, 3, 3)`` and ``p_f (F, 3)`` in
     the model's dtype (and device), and their links (-1: the world); the names checked by
     :func:`frame_names`."""
+    check_model(model)
     fr = [model.frames[f] for f in frame_names(model, frames)]
     return (torch.stack([f.R for f in fr]).to(model.dtype),
             torch.stack([f.p for f in fr]).to(model.dtype), [f.link for f in fr])

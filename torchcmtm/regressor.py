@@ -100,7 +100,9 @@ def inertial_parameters(model: Model) -> Tensor:
     I = model.inertia_symmetric() + m[..., None, None] * (C.mT @ C)
     six = torch.stack((I[..., 0, 0], I[..., 0, 1], I[..., 1, 1], I[..., 0, 2], I[..., 1, 2],
                        I[..., 2, 2]), dim=-1)
-    return torch.cat((m[..., None], m[..., None] * c, six), dim=-1).flatten(-2)
+    parts = (m[..., None], m[..., None] * c, six)          # each parameter its own batch
+    lead = torch.broadcast_shapes(*(x.shape[:-1] for x in parts))   # (*Bm, L)
+    return torch.cat([x.expand(lead + x.shape[-1:]) for x in parts], dim=-1).flatten(-2)
 
 
 def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -71,7 +71,14 @@ from .jacobians import (
     torque_jacobian,
     velocity_from_qdot,
 )
-from .kinematics import Kinematics, kinematics, subtree_sum, world_axes, world_motion
+from .kinematics import (
+    Kinematics,
+    check_kinematics,
+    kinematics,
+    subtree_sum,
+    world_axes,
+    world_motion,
+)
 from .layers import (
     PARAMS,
     ModelModule,
@@ -101,6 +108,7 @@ def mass_matrix_from_kinematics(model: Model, kin: Kinematics) -> Tensor:
     ``kin.p`` relative to the first link's origin (``centred=True`` of
     :func:`~torchcmtm.kinematics.kinematics`), or to any fixed point: the result does not
     depend on it, but about a distant one its terms would lose digits."""
+    check_kinematics(model, kin)
     m, h, Ibar = world_inertias(model, kin.R, kin.p)
     packed = subtree_sum(model, torch.cat((m[..., None], h, Ibar.flatten(-2)), dim=-1), -2)
     packed = model.per_dof(packed, -2)
@@ -185,6 +193,7 @@ def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
 def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravity,
                  f_ext: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Checked ``(q, qd)``, ``qdd`` and the Cholesky factor of M of the forward dynamics."""
+    check_model(model)
     if model.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"forward dynamics needs a float32 or float64 model (torch's Cholesky "
                         f"factorisation has no {model.dtype} kernel), got {model.dtype}: "
