@@ -235,6 +235,15 @@ def test_bad_inputs_raise_clear_errors():
         tc.frame_motion(model, tc.forward_kinematics(model, q), ["nope"])
     with pytest.raises(IndexError, match="out of range"):
         tc.joint_wrench_jacobian(model, q, qd, qdd, links=[model.n_links])
+    # a tensor given in an option's place (gravity passed positionally as coords) is named
+    # in a few characters, not printed whole
+    big = torch.zeros(100, 3, dtype=torch_f64)
+    for call in (lambda: tc.torque_jacobian(model, q, qd, qdd, big),
+                 lambda: tc.frame_jacobian(model, next(iter(model.frames)), q, big),
+                 lambda: tc.layers.InverseDynamics(model, coords=big)):
+        with pytest.raises(ValueError, match=r"must be one of \(.*\), got tensor") as err:
+            call()
+        assert len(str(err.value)) < 120
 
 
 def _f64(*shape):

@@ -742,6 +742,16 @@ def test_rollout_dt_is_checked(dt, exc, pattern):
         rollout(model, q0, qd0, _zero_torque, dt, n_steps=2)
 
 
+def test_missing_velocities_are_refused_not_read_as_zeros():
+    """integrate's increment and rollout's initial velocity are required: None was read as
+    zeros (q unchanged, a start from rest) where the other functions refuse it."""
+    model, q0, qd0 = _pendulum_state()
+    with pytest.raises(TypeError, match=r"v must be a tensor of tangent increments .*got None"):
+        integrate(model, q0, None)
+    with pytest.raises(TypeError, match=r"qd0 must be a tensor of initial joint velocities"):
+        rollout(model, q0, None, _zero_torque, 0.01, n_steps=2)
+
+
 def test_rollout_tensor_dt_and_other_valid_steps():
     """A 0-d tensor dt works (and carries a gradient); integer-like n_steps and dt work."""
     model, q0, qd0 = _pendulum_state((3,))

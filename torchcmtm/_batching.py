@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import operator
+import reprlib
 from collections.abc import Callable
 
 import torch
@@ -77,7 +78,8 @@ def check_chunk_size(chunk_size, model=None) -> int | None:
     if chunk_size is None:
         return None
     if isinstance(chunk_size, bool) or not hasattr(type(chunk_size), "__index__"):
-        raise TypeError(f"chunk_size must be a positive int, -1 or None, got {chunk_size!r}")
+        raise TypeError("chunk_size must be a positive int, -1 or None, got "
+                        f"{reprlib.repr(chunk_size)}")
     chunk_size = operator.index(chunk_size)
     if chunk_size == -1 and model is not None:
         return default_chunk(model)

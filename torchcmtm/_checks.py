@@ -77,11 +77,18 @@ def caller_stacklevel() -> int:
     return level
 
 
+def check_choice(name: str, x, choices: tuple[str, ...]) -> str:
+    """ValueError unless ``x`` is one of the strings ``choices``; returns ``x``."""
+    if not isinstance(x, str) or x not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {reprlib.repr(x)}")
+    return x
+
+
 def check_flag(name: str, x) -> bool:
     """``x`` if it is a bool, else TypeError naming ``name`` (a truthy string such as
     ``"false"`` must not switch an option on)."""
     if not isinstance(x, bool):
-        raise TypeError(f"{name} must be a bool, got {x!r}")
+        raise TypeError(f"{name} must be a bool, got {reprlib.repr(x)}")
     return x
 
 
@@ -98,7 +105,8 @@ def as_real(name: str, x, none: bool = False) -> float | None:
     else:
         ok = isinstance(x, numbers.Real) and not isinstance(x, bool)
     if not ok:
-        raise TypeError(f"{name} must be a real number{' or None' if none else ''}, got {x!r}")
+        raise TypeError(f"{name} must be a real number{' or None' if none else ''}, "
+                        f"got {reprlib.repr(x)}")
     return float(x)
 
 
@@ -146,7 +154,7 @@ def as_index(name: str, x, n: int, of: str = "items") -> int:
         raise TypeError(f"{name} must be an integer index, got an array of shape "
                         f"{tuple(x.shape)} and dtype {x.dtype}")
     if isinstance(x, bool) or (not isinstance(x, Tensor) and not hasattr(x, "__index__")):
-        raise TypeError(f"{name} must be an integer index (or a name), got {x!r}")
+        raise TypeError(f"{name} must be an integer index (or a name), got {reprlib.repr(x)}")
     i = operator.index(x) if not isinstance(x, Tensor) else int(x)
     if not -n <= i < n:
         raise IndexError(f"{name} = {i} is out of range for {n} {of}")

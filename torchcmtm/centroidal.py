@@ -52,7 +52,7 @@ from torch import Tensor
 
 from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
 from .dynamics import link_coms, world_inertias
-from .jacobians import COORDS, Jacobian, _to_q_coords, coordinate_jet
+from .jacobians import Jacobian, _check_coords, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
 from .model import Model
 from .spatial import (
@@ -92,11 +92,6 @@ class CentroidalDerivatives(NamedTuple):
     centroidal: Centroidal
     dh: Jacobian
     dhdot: Jacobian
-
-
-def _check_coords(coords: str) -> None:
-    if coords not in COORDS:
-        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
 
 
 def _shift(c: Tensor, F: Tensor) -> Tensor:

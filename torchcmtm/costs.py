@@ -16,12 +16,13 @@ values propagate as NaN; under :func:`~torchcmtm.check_finite` NaN or Inf in the
 from __future__ import annotations
 
 import math
+import reprlib
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
-from ._checks import check_int, check_values
+from ._checks import check_choice, check_int, check_values
 
 __all__ = [
     "waypoint_penalty",
@@ -88,8 +89,7 @@ def _check_nonnegative(name: str, value: Tensor | float) -> None:
 
 
 def _check_reduction(reduction: str) -> None:
-    if reduction not in ("sum", "none"):
-        raise ValueError(f"reduction must be 'sum' or 'none', got {reduction!r}")
+    check_choice("reduction", reduction, ("sum", "none"))
 
 
 def _reduce(values: Tensor, reduction: str) -> Tensor:
@@ -191,7 +191,7 @@ def _as_pairs(pairs: Pairs, n_points: int, device: torch.device) -> Tensor:
             idx = torch.as_tensor(pairs)
         except (TypeError, ValueError, RuntimeError) as err:
             raise TypeError(
-                f"pairs must be an integer tensor or nested list, got {pairs!r}"
+                f"pairs must be an integer tensor or nested list, got {reprlib.repr(pairs)}"
             ) from err
         if idx.numel() == 0:
             idx = idx.reshape(0, 2).long()

@@ -52,7 +52,14 @@ from ._batching import (
     in_chunks,
     under_func_transform,
 )
-from ._checks import as_state, as_vector, check_broadcast, constant_tensor, index_list
+from ._checks import (
+    as_state,
+    as_vector,
+    check_broadcast,
+    check_choice,
+    constant_tensor,
+    index_list,
+)
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_loads
 from .kinematics import (
@@ -403,9 +410,9 @@ def _link_selection(model: Model, links) -> Tensor:
     return constant_tensor(idx, torch.long, model.device)
 
 
-def _check_coords(coords: str) -> None:
-    if coords not in COORDS:
-        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
+def _check_coords(coords: str) -> str:
+    """ValueError unless ``coords`` is one of :data:`COORDS`; returns it."""
+    return check_choice("coords", coords, COORDS)
 
 
 def _masked(mask: Tensor, x: Tensor) -> Tensor:
@@ -746,8 +753,7 @@ def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     dq``.
     """
     _check_coords(coords)
-    if reference not in REFERENCES:
-        raise ValueError(f"reference must be one of {REFERENCES}, got {reference!r}")
+    check_choice("reference", reference, REFERENCES)
     q, _, _, batch = as_state(model, q)                      # with the parameters' batch
     q = q.expand(batch + q.shape[-1:])
     R, p, _, p_rel = link_poses(model, q, centred=True)    # about the first link's origin

@@ -21,6 +21,7 @@ backward; ``torch.func.vmap`` / ``jacrev`` can.
 
 from __future__ import annotations
 
+import reprlib
 import warnings
 from collections.abc import Sequence
 
@@ -38,8 +39,8 @@ from ._checks import (
 )
 from .dynamics import GRAVITY, _inverse_dynamics, check_f_ext, check_loads, inverse_dynamics
 from .jacobians import (
-    COORDS,
     Jacobian,
+    _check_coords,
     _coordinate_jet,
     _JetGroup,
     _needs_reverse_grad,
@@ -95,7 +96,7 @@ class ModelModule(nn.Module):
             learnable = (learnable,)
         if not isinstance(learnable, Sequence) or not all(isinstance(x, str) for x in learnable):
             raise TypeError(f"learnable must be a parameter name or a sequence of them (some "
-                            f"of {list(PARAMS)}), got {learnable!r}")
+                            f"of {list(PARAMS)}), got {reprlib.repr(learnable)}")
         unknown = sorted(set(learnable) - set(PARAMS))
         if unknown:
             raise ValueError(f"learnable: unknown parameters {unknown}; expected some of "
@@ -182,12 +183,6 @@ def _model_for(robot: ModelModule, gravity: Tensor | None, **inputs) -> Model:
                         "(the layer shares its ModelModule with a layer that was converted "
                         "alone); convert this layer too (layer.to(...))")
     return model
-
-
-def _check_coords(coords: str) -> str:
-    if coords not in COORDS:
-        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
-    return coords
 
 
 def _broadcast_state(model: Model, q, qd, qdd) -> tuple[Tensor, ...]:

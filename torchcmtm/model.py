@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import reprlib
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -482,7 +483,7 @@ class Model:
         as :meth:`torch.Tensor.to`, tensors already there are shared, not copied."""
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"Model.to: dtype must be a floating point torch.dtype (e.g. "
-                            f"torch.float32), got {dtype!r}")
+                            f"torch.float32), got {reprlib.repr(dtype)}")
         if device is not None:
             if isinstance(device, bool) or not isinstance(device, (str, int, torch.device)):
                 raise TypeError(f"Model.to: device must be a torch.device, a device string or "
@@ -742,12 +743,12 @@ def _array(where: str, arg: str, x, shape: tuple[int, ...]) -> Tensor:
     if isinstance(x, (str, bytes)) or (isinstance(x, Tensor) and (
             x.is_complex() or x.dtype == torch.bool)) or kind not in (None, "f", "i", "u"):
         raise TypeError(f"{where}: {arg} must be {what} (a sequence, array or tensor of shape "
-                        f"{shape}), got {x!r}")
+                        f"{shape}), got {reprlib.repr(x)}")
     try:
         t = torch.as_tensor(x, dtype=torch.float64).clone()
     except (TypeError, ValueError, RuntimeError):
         raise TypeError(f"{where}: {arg} must be {what} (a sequence, array or tensor of shape "
-                        f"{shape}), got {x!r}") from None
+                        f"{shape}), got {reprlib.repr(x)}") from None
     if t.shape != shape:
         raise ValueError(f"{where}: {arg} must have shape {shape}, got {tuple(t.shape)}")
     if not bool(torch.isfinite(t).all()):

@@ -60,7 +60,7 @@ from .dynamics import (
     world_inertias,
 )
 from .jacobians import (
-    COORDS,
+    _check_coords,
     _composite,
     _coordinate_jet,
     _jet_groups,
@@ -175,11 +175,6 @@ def coriolis_matrix(model: Model, q: Tensor, qd: Tensor) -> Tensor:
 
 
 # --- forward dynamics ----------------------------------------------------------------------
-
-
-def _check_coords(coords: str) -> None:
-    if coords not in COORDS:
-        raise ValueError(f"coords must be one of {COORDS}, got {coords!r}")
 
 
 def _as_tau(model: Model, tau, batch: torch.Size, name: str = "tau") -> Tensor:
@@ -480,6 +475,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
 
     q: (*B, nq), v: (*B, nv) -> (*B, nq).
     """
+    check_given("v", v, "of tangent increments (*B, nv)")
     q, v, _, batch = as_state(model, q, v, names=("q", "v", "qdd"))
     q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
     out = q + v
@@ -571,7 +567,7 @@ def _check_steps(n_steps) -> int:
     else:
         ok = not isinstance(n_steps, bool) and hasattr(n_steps, "__index__")
     if not ok:
-        raise TypeError(f"n_steps must be an int, got {n_steps!r}")
+        raise TypeError(f"n_steps must be an int, got {reprlib.repr(n_steps)}")
     n = operator.index(n_steps) if not isinstance(n_steps, Tensor) else int(n_steps)
     if n < 0:
         raise ValueError(f"n_steps must be >= 0, got {n}")
@@ -650,6 +646,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
         with the batch shape of the state, the torques, the loads and the model's
         parameters (also when T = 0).
     """
+    check_given("qd0", qd0, "of initial joint velocities (*B, nv)")
     q, qd, _, batch = as_state(model, q0, qd0, names=("q0", "qd0", "qdd"))
     dt = _check_dt(model, dt)
     check_flag("analytical_grad", analytical_grad)

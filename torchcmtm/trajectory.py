@@ -204,7 +204,7 @@ def bspline_basis(
 def _check_sequence(name: str, x: Any) -> list:
     """``x`` as a list; TypeError unless it is a sequence (not a string)."""
     if not isinstance(x, Sequence) or isinstance(x, str):
-        raise TypeError(f"{name} must be a sequence, got {x!r}")
+        raise TypeError(f"{name} must be a sequence, got {reprlib.repr(x)}")
     return list(x)
 
 
@@ -217,7 +217,8 @@ def _as_float64(name: str, value: ArrayLike) -> Tensor:
     try:
         return torch.as_tensor(np.array(value, dtype=np.float64))
     except (TypeError, ValueError) as err:
-        raise TypeError(f"{name} must be a tensor or array of floats, got {value!r}") from err
+        raise TypeError(f"{name} must be a tensor or array of floats, "
+                        f"got {reprlib.repr(value)}") from err
 
 
 class BSplineTrajectory(nn.Module):
@@ -335,7 +336,7 @@ class BSplineTrajectory(nn.Module):
             t_c = as_real(f"{name} time", t_c)
             if value is None or isinstance(value, (str, bytes, bool)):
                 raise TypeError(f"{name} value must be a float or an array of floats, "
-                                f"got {value!r}")
+                                f"got {reprlib.repr(value)}")
             n_seg = self.n_basis - self.degree
             tol = self.spacing * _interval_tolerance(np.finfo(np.float64).eps, n_seg, self.t0,
                                                      self.spacing)

@@ -23,7 +23,7 @@ from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _xml_core
 from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
 
-from ._checks import caller_stacklevel, check_flag
+from ._checks import caller_stacklevel, check_choice, check_flag
 
 __all__ = ["URDFError", "URDFJoint", "URDFLink", "URDFTree", "read_urdf", "SUPPORTED_JOINT_TYPES"]
 
@@ -102,8 +102,7 @@ def read_urdf(
             triangle inequality (default); ``False`` downgrades that to one warning, for
             published models with degenerate inertias.
     """
-    if mimic not in ("independent", "error"):
-        raise ValueError(f"mimic must be 'independent' or 'error', got {mimic!r}")
+    check_choice("mimic", mimic, ("independent", "error"))
     check_flag("check_inertia", check_inertia)
     robot = _build_robot(_parse_xml(_read_bytes(source)))
     bad_inertia: list[str] = []
