@@ -55,10 +55,10 @@ def test_compiles_to_one_graph_equal_to_eager(problem, name):
 
 
 def test_compiled_torque_jacobian_off_symmetric_inertias(problem):
-    """A learnable inertia leaves the symmetric matrices after an optimiser step; its
-    symmetric part is what the model uses (``Model.inertia_symmetric``), compiled as in
-    eager: equal Jacobians, equal to the symmetrised model's, and equal, symmetric inertia
-    gradients (the compiled row factors use ``M a`` for ``M^T a``, which needs this)."""
+    """An inertia off the symmetric matrices (set by hand) acts as its symmetric part
+    (``Model.inertia_symmetric``), compiled as in eager: equal Jacobians, equal to the
+    symmetrised model's, and equal, symmetric inertia gradients (the compiled row factors
+    use ``M a`` for ``M^T a``, which needs this)."""
     model, (q, qd, qdd, _) = problem
     g = torch.Generator().manual_seed(5)
     inertia = model.inertia + 0.01 * torch.randn(model.inertia.shape, dtype=torch.float64,
@@ -80,6 +80,50 @@ def test_compiled_torque_jacobian_off_symmetric_inertias(problem):
     assert rel_err(y, y_ref) < 1e-13 and rel_err(dI, dI_ref) < 1e-13
     assert rel_err(y_ref, loss(0.5 * (inertia + inertia.mT))) < 1e-14
     assert rel_err(dI_ref, dI_ref.mT) < 1e-15
+
+
+@pytest.mark.parametrize("dim, index", [(-3, [1, 0, 1]), (1, [2]), (-1, [[3, 0], [1, 1]])],
+                         ids=["link_axis", "one_of_one_level", "rotvec_groups"])
+def test_compiled_selection_equals_index_select(dim, index):
+    """The masked sum that ``select`` takes under compile where a gradient is needed gives
+    ``index_select``'s values (NaN in an unselected entry stays out) and gradients."""
+    from torchcmtm._indexing import select
+
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(2, 3, 3, 4, dtype=torch.float64, generator=g)
+    index = torch.tensor(index)
+    unselected = min(set(range(x.shape[dim])) - set(index.flatten().tolist()))
+    x.select(dim, unselected)[0, 0] = float("nan")
+    want = x.index_select(dim, index.flatten()).unflatten(dim, index.shape)
+    w = torch.randn(want.shape, dtype=torch.float64, generator=g)
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda x: select(x, dim, index), backend="aot_eager",
+                             fullgraph=True)
+    for fn in (compiled, lambda x: select(x, dim, index)):
+        xg = x.clone().requires_grad_(True)
+        got = fn(xg)
+        assert torch.equal(got, want)
+        grad = torch.autograd.grad((got * w).sum(), xg)[0]
+        assert torch.equal(grad, torch.zeros_like(x).index_add_(
+            dim % x.ndim, index.flatten(), w.flatten(dim % x.ndim, dim % x.ndim + index.ndim - 1)))
+
+
+def test_penalties_with_tensor_operands_compile_to_one_graph():
+    """Tensor targets, bounds and pairs on the CPU: the value checks (NaN, lower <= upper,
+    pair range) are data-dependent guards under compile, so they are skipped there."""
+    from torchcmtm import costs
+
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(10, 4, 3, dtype=torch.float64, generator=g)
+    target = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    lo, hi = torch.full((3,), -0.5, dtype=torch.float64), torch.full((3,), 0.5, dtype=torch.float64)
+    pairs = costs.nonadjacent_pairs(4)
+    for fn in (lambda x: costs.waypoint_penalty(x, target, torch.tensor(2.0, dtype=x.dtype)),
+               lambda x: costs.limit_penalty(x, lo, hi),
+               lambda x: costs.min_distance_penalty(x, pairs, 0.1)):
+        torch._dynamo.reset()
+        compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
+        assert rel_err(compiled(x), fn(x)) < 1e-15
 
 
 def test_compiled_motion_cross_product_equals_the_operator():
@@ -128,6 +172,51 @@ def test_inductor_code_equals_eager(problem, options):
     for got, want in zip(fn(model, q, qd, qdd, None), CASES["torque_jacobian"](
             model, q, qd, qdd, None), strict=True):
         assert rel_err(got, want) < 1e-13
+
+
+@needs_cxx
+def test_inductor_gradients_through_kinematics_equal_eager():
+    """Autograd through the compiled pose and twist chains with inductor's default options
+    (which vectorise), on a chain (spherical, revolute, spherical) whose levels hold one
+    link each: with more than one thread the backward of ``index_select`` gave gradient
+    errors of 0.5-2.8 (or corrupted the heap) without ``torchcmtm._indexing.select``."""
+    b = tc.ModelBuilder()
+    inertia = [[0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]
+    b.add_root("base")
+    b.add_joint("j1", "base", "l1", "spherical", p=(0, 0, 0.3), mass=1.0, inertia=inertia)
+    b.add_joint("j2", "l1", "l2", "revolute", axis=(0, 1, 0), p=(0, 0, 0.3), mass=1.0,
+                inertia=inertia)
+    b.add_joint("j3", "l2", "l3", "spherical", p=(0, 0, 0.3), mass=1.0, inertia=inertia)
+    b.add_frame("tip", "l3", p=(0, 0, 0.2))
+    model = b.build()
+    q, qd, qdd = random_state(model, seed=7, batch=(4,))
+    frames = ["tip"]
+    g = torch.Generator().manual_seed(8)
+
+    def motion(q, qd, qdd):
+        kin = tc.forward_kinematics(model, q, qd, qdd)
+        fm = tc.frame_motion(model, kin, frames)
+        return kin.p, kin.R, kin.v, kin.vd, fm.p, fm.vd
+
+    weights = [torch.randn(x.shape, dtype=torch.float64, generator=g)
+               for x in motion(q, qd, qdd)]
+
+    def loss(q, qd, qdd):
+        return sum((x * w).sum() for x, w in zip(motion(q, qd, qdd), weights, strict=True))
+
+    def grads(f):
+        x = [t.clone().requires_grad_(True) for t in (q, qd, qdd)]
+        return torch.autograd.grad(f(*x), x)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)              # one thread writes plain stores, not atomic adds
+    try:
+        torch._dynamo.reset()
+        compiled = torch.compile(loss, dynamic=False)
+        for got, want in zip(grads(compiled), grads(loss), strict=True):
+            assert rel_err(got, want) < 1e-13
+    finally:
+        torch.set_num_threads(threads)
 
 
 @needs_cxx

@@ -51,6 +51,7 @@ import torch
 from torch import Tensor
 
 from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
+from ._indexing import select
 from .dynamics import link_coms, world_inertias
 from .jacobians import Jacobian, _check_coords, _to_q_coords, coordinate_jet
 from .kinematics import Kinematics, kinematics, subtree_sum, world_axes
@@ -155,13 +156,13 @@ def _parts(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     hh, Fh = sums[..., 36:42], sums[..., 42:48]
     Gh = sums[..., 48:].unflatten(-1, (6, 6)) if derivatives else None
     roots = _roots(model)
-    Mtot = Mh.index_select(-3, roots).sum(-3)
+    Mtot = select(Mh, -3, roots).sum(-3)
     m = Mtot[..., 0, 0]
     c = torch.stack((Mtot[..., 5, 1], Mtot[..., 3, 2], Mtot[..., 4, 0]), dim=-1) / m[..., None]
     a = world_axes(model, R, p)
     A_O = (model.per_dof(Mh, -3) @ a[..., None])[..., 0].mT                 # (*B, 6, nv)
-    h_O = hh.index_select(-2, roots).sum(-2)
-    hdot_O = Fh.index_select(-2, roots).sum(-2)
+    h_O = select(hh, -2, roots).sum(-2)
+    hdot_O = select(Fh, -2, roots).sum(-2)
     hg = _shift(c, h_O[..., None])[..., 0]
     dhg = _shift(c, hdot_O[..., None])[..., 0]
     cen = Centroidal(m, c + kin.p_rel[..., 0, :], hg, dhg, _shift(c, A_O))  # + link 0's origin
@@ -247,8 +248,8 @@ def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
     par = constant_tensor([L if model.parents[j] < 0 else model.parents[j]
                            for j in model.dof_link_list], torch.long, model.device)
     zero6 = torch.zeros_like(P.nu[..., :1, :])
-    nu_p = torch.cat((P.nu, zero6), -2).index_select(-2, par)        # the parents', zero at roots
-    alpha_p = torch.cat((P.alpha, zero6), -2).index_select(-2, par)
+    nu_p = select(torch.cat((P.nu, zero6), -2), -2, par)        # the parents', zero at roots
+    alpha_p = select(torch.cat((P.alpha, zero6), -2), -2, par)
     Mh, Gh = model.per_dof(P.Mh, -3), model.per_dof(P.Gh, -3)
     hh, Fh, nu_j = (model.per_dof(x, -2) for x in (P.hh, P.Fh, P.nu))
 

@@ -7,7 +7,8 @@ continuous gradients and are zero exactly when the constraint holds.
 Every penalty returns a scalar (sum over all elements) with ``reduction="sum"`` (default) or the
 unreduced per-element tensor with ``reduction="none"``.  For tensors on an accelerator no
 function synchronises with the host: validations that need tensor values run only for Python
-numbers and CPU tensors, and Python numbers enter the arithmetic as scalars.  Pass ``pairs`` as
+numbers and CPU tensors, and not under ``torch.compile`` (where they would be data-dependent
+guards and graph breaks), and Python numbers enter the arithmetic as scalars.  Pass ``pairs`` as
 an int64 tensor on the points' device to avoid a host-to-device copy per call.  NaN points and
 values propagate as NaN; under :func:`~torchcmtm.check_finite` NaN or Inf in them raise
 (``x``, ``p``, a tensor ``target``, ``points``), which reads their values.
@@ -23,6 +24,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_choice, check_int, check_values
+from ._indexing import select
 
 __all__ = [
     "waypoint_penalty",
@@ -50,6 +52,12 @@ def _check_floating(name: str, x: object, min_ndim: int = 0) -> Tensor:
     return x
 
 
+def _reads_values(value: Tensor) -> bool:
+    """Whether a validation may read ``value``'s entries: a CPU tensor outside
+    ``torch.compile`` (module doc)."""
+    return value.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
 def _as_operand(
     name: str, value: Tensor | float, like: Tensor, shape: torch.Size
 ) -> Tensor | float:
@@ -65,7 +73,7 @@ def _as_operand(
         return float(value)
     if not (value.is_floating_point() or value.dtype in (torch.int32, torch.int64)):
         raise TypeError(f"{name} must be a real tensor, got dtype {value.dtype}")
-    if value.device.type == "cpu" and value.is_floating_point() and bool(value.isnan().any()):
+    if _reads_values(value) and value.is_floating_point() and bool(value.isnan().any()):
         raise ValueError(f"{name} must not contain NaN")
     try:
         ok = torch.broadcast_shapes(value.shape, shape) == shape
@@ -79,10 +87,9 @@ def _as_operand(
 
 
 def _check_nonnegative(name: str, value: Tensor | float) -> None:
-    """Finite and ``>= 0``: checked for Python numbers and CPU tensors (no host sync on
-    accelerators)."""
+    """Finite and ``>= 0``: checked for Python numbers and CPU tensors (module doc)."""
     if isinstance(value, Tensor):
-        if value.device.type == "cpu" and not bool((value.isfinite() & (value >= 0)).all()):
+        if _reads_values(value) and not bool((value.isfinite() & (value >= 0)).all()):
             raise ValueError(f"{name} must be finite and >= 0")
     elif not (math.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -123,7 +130,7 @@ def _bounds(x: Tensor, lower: Bound, upper: Bound) -> tuple[Bound, Bound]:
         raise ValueError("at least one of lower, upper must be given")
     lo = None if lower is None else _as_operand("lower", lower, x, x.shape)
     hi = None if upper is None else _as_operand("upper", upper, x, x.shape)
-    on_host = all(not isinstance(b, Tensor) or b.device.type == "cpu" for b in (lower, upper))
+    on_host = all(not isinstance(b, Tensor) or _reads_values(b) for b in (lower, upper))
     if lo is not None and hi is not None and on_host:
         lo64, hi64 = (torch.as_tensor(b, dtype=torch.float64) for b in (lower, upper))
         bad = lo64 > hi64
@@ -199,12 +206,12 @@ def _as_pairs(pairs: Pairs, n_points: int, device: torch.device) -> Tensor:
         raise TypeError(f"pairs must hold integers, got dtype {idx.dtype}")
     if idx.ndim != 2 or idx.shape[1] != 2:
         raise ValueError(f"pairs must have shape (n_pairs, 2), got shape {tuple(idx.shape)}")
-    if idx.device.type == "cpu" and idx.numel() and bool(((idx < 0) | (idx >= n_points)).any()):
+    if _reads_values(idx) and idx.numel() and bool(((idx < 0) | (idx >= n_points)).any()):
         raise ValueError(
             f"pairs entries must lie in [0, P) = [0, {n_points}), got values in "
             f"[{int(idx.min())}, {int(idx.max())}]"
         )
-    if idx.device.type == "cpu" and bool((idx[:, 0] == idx[:, 1]).any()):
+    if _reads_values(idx) and bool((idx[:, 0] == idx[:, 1]).any()):
         raise ValueError("pairs must join two different points, got a pair (a, a)")
     return idx.to(device=device, dtype=torch.int64)
 
@@ -224,7 +231,7 @@ def distances(points: Tensor, pairs: Pairs) -> Tensor:
     points = _check_floating("points", points, 2)
     check_values("points", points)
     idx = _as_pairs(pairs, points.shape[-2], points.device)
-    diff = points.index_select(-2, idx[:, 0]) - points.index_select(-2, idx[:, 1])
+    diff = select(points, -2, idx[:, 0]) - select(points, -2, idx[:, 1])
     sq = diff.square().sum(dim=-1)
     positive = sq > 0
     # where sq is 0 (coincident points) the value is sq itself, 0 with gradient 2 diff = 0;

@@ -60,6 +60,7 @@ from ._checks import (
     constant_tensor,
     index_list,
 )
+from ._indexing import select
 from .cmtm import joint_variation_blocks, joint_variation_world, local_variation
 from .dynamics import GRAVITY, check_loads
 from .kinematics import (
@@ -339,15 +340,15 @@ def _pair_products(model: Model, rows: Sequence[int] | None, ell: Tensor, a: Ten
         return torch.where(anc, X, Y, out=out)
     ra, ca, rd, cd, pos = (torch.tensor(x, dtype=torch.long, device=a.device)
                            for x in _pair_lists(model, rows))
-    Cf, Pf = _flat_columns(C).index_select(-1, ca), _flat_columns(Psi).index_select(-1, cd)
-    ell, a = ell.index_select(-2, ra), a.index_select(-2, rd)     # (*B, P, k)
+    Cf, Pf = select(_flat_columns(C), -1, ca), select(_flat_columns(Psi), -1, cd)
+    ell, a = select(ell, -2, ra), select(a, -2, rd)     # (*B, P, k)
     X = ell[..., 0] * Cf[..., 0, :]
     for k in range(1, 9):
         X = torch.addcmul(X, ell[..., k], Cf[..., k, :])
     Y = a[..., 0] * Pf[..., 0, :]
     for k in range(1, 6):
         Y = torch.addcmul(Y, a[..., k], Pf[..., k, :])
-    flat = torch.cat((X, Y, X.new_zeros(X.shape[:-1] + (1,))), -1).index_select(-1, pos)
+    flat = select(torch.cat((X, Y, X.new_zeros(X.shape[:-1] + (1,))), -1), -1, pos)
     return flat.unflatten(-1, (anc.shape[0], anc.shape[1]))
 
 
@@ -359,7 +360,7 @@ def _with_armature(model: Model, r: Tensor | None, flat: Tensor, in_place: bool)
     nv, n_r = model.nv, flat.shape[-2]
     at = torch.arange(n_r, device=flat.device)
     dofs = at if r is None else r
-    arm = model.armature.index_select(-1, dofs)
+    arm = select(model.armature, -1, dofs)
     if in_place:
         flat[..., at, dofs + 2 * nv] += arm
         return flat
@@ -505,7 +506,7 @@ def _rate_jets(model: Model, q: Tensor, qdot: Tensor, qddot: Tensor, second: boo
     """
     groups = []
     for t, idx in model.rotvec_groups:                                  # idx (n, k)
-        qi, qdi, qddi = q[..., idx], qdot[..., idx], qddot[..., idx]    # (*B, n, k)
+        qi, qdi, qddi = (select(x, -1, idx) for x in (q, qdot, qddot))  # (*B, n, k)
         r, rd, rdd = qi[..., -3:], qdi[..., -3:], qddi[..., -3:]
         Jr, Jrd, Jrdd = so3_right_jacobian_jet(r, rd, rdd if second else None)
         w = rot(Jr, rd)
@@ -541,15 +542,15 @@ def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, qdot: Tensor |
     qdot = qd if qdot is None else qdot.expand(batch + qdot.shape[-1:])
     qddot = qdd
     for t, idx in model.rotvec_groups:                                  # idx (n, k)
-        qi, psi, psid = q[..., idx], qd[..., idx], qdd[..., idx]     # (*B, n, k)
+        qi, psi, psid = (select(x, -1, idx) for x in (q, qd, qdd))       # (*B, n, k)
         r, w, wd = qi[..., -3:], psi[..., -3:], psid[..., -3:]
         Jinv = so3_right_jacobian_inv(r)
-        rd = qdot[..., idx][..., -3:] if known else rot(Jinv, w)
+        rd = select(qdot, -1, idx)[..., -3:] if known else rot(Jinv, w)
         _, Jrd, _ = so3_right_jacobian_jet(r, rd, None)
         rdd = rot(Jinv, wd - rot(Jrd, rd))
         if t == JointType.FREE:
             R = so3_exp(r)
-            pd = qdot[..., idx][..., :3] if known else rot(R, psi[..., :3])
+            pd = select(qdot, -1, idx)[..., :3] if known else rot(R, psi[..., :3])
             pdd = rot(R, cross(w, psi[..., :3]) + psid[..., :3])
             rd, rdd = torch.cat((pd, rd), -1), torch.cat((pdd, rdd), -1)
         flat = idx.flatten()
@@ -599,7 +600,7 @@ def _jet_inverse(model: Model, q: Tensor) -> Tensor:
     free joint ``q = [p; r]``; blocks in the order of ``CoordinateJet.dofs``."""
     blocks = []
     for t, idx in model.rotvec_groups:                                  # idx (n, k)
-        r = q[..., idx][..., -3:]
+        r = select(q, -1, idx)[..., -3:]
         Jinv = so3_right_jacobian_inv(r)                                 # (*B, n, 3, 3)
         blocks.append(Jinv if t == JointType.SPHERICAL else _blkdiag2(so3_exp(r), Jinv))
     return _block_diag(blocks)
@@ -614,13 +615,13 @@ def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> 
     computed.  q (*B, nq); X (*B, *rows, nv) with ``n_rows`` row dimensions.
     """
     for t, idx in model.rotvec_groups:                                  # idx (n, k)
-        r = q[..., idx][..., -3:]
+        r = select(q, -1, idx)[..., -3:]
         J = so3_right_jacobian(r)                                     # (*B, n, 3, 3)
         if t == JointType.FREE:
             J = _blkdiag2(so3_exp(r).mT, J)
         J = J.reshape(J.shape[:-3] + (1,) * n_rows + J.shape[-3:])
         flat = idx.flatten()
-        cols = X.index_select(-1, flat).unflatten(-1, idx.shape)[..., None, :]  # (.., n, 1, k)
+        cols = select(X, -1, flat).unflatten(-1, idx.shape)[..., None, :]  # (.., n, 1, k)
         X = _with_columns(X, flat, (cols @ J)[..., 0, :].flatten(-2))
     return X
 
@@ -630,7 +631,7 @@ def _to_q_coords(jac: Jacobian, jet: CoordinateJet | None) -> Jacobian:
     if jet is None:
         return jac
     idx = jet.dofs
-    Tt, Tp, Tpd = (x.index_select(-1, idx) for x in jac)
+    Tt, Tp, Tpd = (select(x, -1, idx) for x in jac)
 
     def mm(x, W):
         return x @ W.reshape(W.shape[:-2] + (1,) * (x.ndim - W.ndim) + W.shape[-2:])
@@ -702,8 +703,8 @@ def _link_motion(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     wm, (q, qd, qdd), _ = _world_motion_of(model, q, qd, qdd, gravity, None)
     sel = _link_selection(model, links)
     C = _column_matrix(_variations(model, wm)).unsqueeze(-3)               # (*B,1,18,3nv)
-    R, p = wm.R[..., sel, :, :], wm.p[..., sel, :]
-    v = A_inv_vec(R, p, wm.nu[..., sel, :])
+    R, p = select(wm.R, -3, sel), select(wm.p, -2, sel)
+    v = A_inv_vec(R, p, select(wm.nu, -2, sel))
     dx = local_variation(R, p, v, C)
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
     jac = _split(_masked(mask, dx))
@@ -768,8 +769,8 @@ def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     if reference == "world":               # v at the world origin: v_O - w x p_O
         lin = lin - cross(ang, p_rel[..., None, None, 0, :].expand(ang.shape))
     else:                                  # v at the frame's origin: v_O + w x p_f
-        Rl = R.index_select(-3, links)
-        p_f = p.index_select(-2, links) + (Rl @ pf[..., None])[..., 0]     # (*B, F, 3)
+        Rl = select(R, -3, links)
+        p_f = select(p, -2, links) + (Rl @ pf[..., None])[..., 0]     # (*B, F, 3)
         lin = lin + cross(ang, p_f[..., None, :].expand(ang.shape))
         if reference == "local":
             R_f = (Rl @ Rf).mT[..., None, :, :]                           # (*B, F, 1, 3, 3)
@@ -790,11 +791,11 @@ def _frame_motion(model: Model, frames: Sequence[str] | str, q: Tensor, qd: Tens
     zero = torch.zeros((), dtype=model.dtype, device=model.device)
 
     def to_frames(x: Tensor) -> Tensor:
-        blocks = x.index_select(-3, rows).unflatten(-2, (3, 6))       # (*B, F, 3, 6, nv)
+        blocks = select(x, -3, rows).unflatten(-2, (3, 6))       # (*B, F, 3, 6, nv)
         y = apply_A_inv(Rf[:, None], pf[:, None], blocks)
         return torch.where(on_world[:, None, None, None], zero, y).flatten(-3, -2)
 
-    v = A_inv_vec(Rf, pf, v_links.index_select(-2, rows))
+    v = A_inv_vec(Rf, pf, select(v_links, -2, rows))
     return Jacobian(*(to_frames(x) for x in J)), torch.where(on_world[:, None], zero, v)
 
 
@@ -835,14 +836,14 @@ def classical_acceleration_jacobian(model: Model, frames: Sequence[str] | str, q
 
 def _to_local_wrench(wm: WorldMotion, sel: Tensor, W: Tensor) -> Tensor:
     """World wrench columns (*B, n, 6, m) to the frames of links ``sel``: ``A_j^T W``."""
-    return apply_A_T(wm.R[..., sel, :, :], wm.p[..., sel, :], W)
+    return apply_A_T(select(wm.R, -3, sel), select(wm.p, -2, sel), W)
 
 
 def _pair_blocks(model: Model, sel: Tensor, H: Tensor, C: Tensor) -> Tensor:
     """``H_j C = G_j rho2 + 2 M_j rho3`` for links ``sel`` on their ancestor pairs, world
     frame; H (*B, L, 6, 9), C (*B, 9, 3nv) -> (*B, n, 6, 3nv)."""
     mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
-    return _masked(mask, H[..., sel, :, :] @ C.unsqueeze(-3))
+    return _masked(mask, select(H, -3, sel) @ C.unsqueeze(-3))
 
 
 def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -976,7 +977,7 @@ def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     def run(model, q, qd, qdd, base_acc, f_ext, out=None):
         a, C, x = _torque_factors(model, q, qd, qdd, base_acc, f_ext)
         ell, Psi = _force_products(a, C, model.per_dof(x, -2))  # per DoF
-        ell_r, a_r = (ell, a) if r is None else (ell.index_select(-2, r), a.index_select(-2, r))
+        ell_r, a_r = (ell, a) if r is None else (select(ell, -2, r), select(a, -2, r))
         flat = _pair_products(model, dofs, ell_r, a_r, C, Psi, anc, desc, out)
         jac = _split(_with_armature(model, r, flat, in_place=out is not None))
         if coords == "q":
@@ -1110,7 +1111,7 @@ def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
     out = list(vjp)
     for grp in groups:
         idx = grp.dofs.flatten()
-        vt, vp, vpd = (x.index_select(-1, idx).unflatten(-1, grp.dofs.shape)
+        vt, vp, vpd = (select(x, -1, idx).unflatten(-1, grp.dofs.shape)
                        for x in vjp)                                    # (*B, n, k)
         c = vp + _row_cross(vpd, grp.psi)
         a0 = vt + _row_cross(vp, grp.psi) + _row_cross(vpd, grp.psid)

@@ -25,6 +25,7 @@ from ._checks import (
     check_model,
     constant_tensor,
 )
+from ._indexing import select
 from .model import JointType, Model
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross, cross_motion, mm, rot, skew, so3_exp
 
@@ -67,7 +68,7 @@ def joint_transforms(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
     Rs, ps = [], []
     batch = q.shape[:-1]
     for t, dofs in model.type_dofs.items():
-        qt = q[..., dofs]  # (*B, n, nv_t)
+        qt = select(q, -1, dofs)  # (*B, n, nv_t)
         n = dofs.shape[0]
         if t == JointType.REVOLUTE:
             axis = model.axis[model.type_links[t]]
@@ -92,15 +93,15 @@ def joint_transforms(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
             ps.append(qt[..., :3])
     R_J, p_J = torch.cat(Rs, dim=-3), torch.cat(ps, dim=-2)
     if len(Rs) > 1:
-        R_J = R_J.index_select(-3, model.type_order_inv)
-        p_J = p_J.index_select(-2, model.type_order_inv)
+        R_J = select(R_J, -3, model.type_order_inv)
+        p_J = select(p_J, -2, model.type_order_inv)
     return R_J, p_J
 
 
 def to_levels(model: Model, x: Tensor, dim: int) -> list[Tensor]:
     """Split a per-link tensor (links along ``dim``) into per-level slices."""
     if not model.level_order_is_identity:
-        x = x.index_select(dim, model.level_order)
+        x = select(x, dim, model.level_order)
     return [x.narrow(dim, s, e - s) for s, e in model.levels]
 
 
@@ -108,7 +109,7 @@ def from_levels(model: Model, parts: list[Tensor], dim: int) -> Tensor:
     """Inverse of :func:`to_levels`."""
     x = torch.cat(parts, dim=dim)
     if not model.level_order_is_identity:
-        x = x.index_select(dim, model.level_order_inv)
+        x = select(x, dim, model.level_order_inv)
     return x
 
 
@@ -231,7 +232,7 @@ def link_poses(model: Model, q: Tensor, centred: bool = False
     Rs, ps = [Rr[0]], [pr[0] - p_rel[..., :1, :] if centred else pr[0]]   # level 0: roots
     for d in range(1, model.n_levels):
         idx = model.level_parent[d]
-        Rp, pp = Rs[-1].index_select(-3, idx), ps[-1].index_select(-2, idx)
+        Rp, pp = select(Rs[-1], -3, idx), select(ps[-1], -2, idx)
         Rs.append(mm(Rp, Rr[d]))
         ps.append(pp + rot(Rp, pr[d]))
     return from_levels(model, Rs, -3), from_levels(model, ps, -2), R_rel, p_rel
@@ -262,7 +263,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
         vd = vd + A_inv_vec(Rr[0], pr[0], base_acc[..., None, :])
     ws = [torch.stack(torch.broadcast_tensors(vr[0], vd), dim=-2)]  # (*B, n, 2, 6): (v, vd)
     for d in range(1, model.n_levels):
-        wp = ws[-1].index_select(-3, model.level_parent[d])
+        wp = select(ws[-1], -3, model.level_parent[d])
         # A_j^{i -1} (v_i, vd_i) at once; eq. 46 and eq. 48
         wl = A_inv_rows(Rr[d], pr[d], wp)
         v = vr[d] + wl[..., 0, :]
@@ -408,10 +409,10 @@ def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> 
     links = constant_tensor([max(k, 0) for k in frame_links], torch.long, dev)
     on_world = constant_tensor([k < 0 for k in frame_links], torch.bool, dev)
     eye = torch.eye(3, dtype=dt, device=dev)
-    Rl = torch.where(on_world[:, None, None], eye, kin.R.index_select(-3, links))
-    pl = torch.where(on_world[:, None], 0.0, kin.p.index_select(-2, links))
-    vl = torch.where(on_world[:, None], 0.0, kin.v.index_select(-2, links))
-    vdl = torch.where(on_world[:, None], 0.0, kin.vd.index_select(-2, links))
+    Rl = torch.where(on_world[:, None, None], eye, select(kin.R, -3, links))
+    pl = torch.where(on_world[:, None], 0.0, select(kin.p, -2, links))
+    vl = torch.where(on_world[:, None], 0.0, select(kin.v, -2, links))
+    vdl = torch.where(on_world[:, None], 0.0, select(kin.vd, -2, links))
     R = mm(Rl, Rf)
     p = pl + rot(Rl, pf)
     v = A_inv_vec(Rf, pf, vl)

@@ -37,6 +37,7 @@ from ._checks import (
     check_model,
     index_list,
 )
+from ._indexing import select
 from .dynamics import GRAVITY, _inverse_dynamics, check_f_ext, check_loads, inverse_dynamics
 from .jacobians import (
     Jacobian,
@@ -304,7 +305,7 @@ def _jet_from_tensors(model: Model, qdot: Tensor, qddot: Tensor, tensors: Sequen
                       ) -> list:
     """The jet groups back from :func:`_jet_tensors` (groups in the order of
     :func:`~torchcmtm.jacobians._rate_jets`; the rates gathered from qdot, qddot)."""
-    return [_JetGroup(idx, *tensors[5 * i:5 * i + 5], qdot[..., idx], qddot[..., idx])
+    return [_JetGroup(idx, *tensors[5 * i:5 * i + 5], select(qdot, -1, idx), select(qddot, -1, idx))
             for i, (_, idx) in enumerate(model.rotvec_groups)]
 
 

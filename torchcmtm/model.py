@@ -44,6 +44,7 @@ from torch import Tensor
 
 from ._cache import SharedCache
 from ._checks import as_index, as_real, caller_stacklevel, check_flag, check_floating
+from ._indexing import select
 from .spatial import (
     A_matrix,
     inertia_matrix,
@@ -355,9 +356,11 @@ class Model:
 
     def inertia_symmetric(self) -> Tensor:
         """``(inertia + inertia^T) / 2`` (*Bm, L, 3, 3): the part of ``inertia`` that every
-        computation uses.  A learnable inertia leaves the symmetric matrices after a
-        gradient step (its plain gradient has an antisymmetric part); the analytical
-        derivatives hold for symmetric ones.  Exact for a symmetric ``inertia``."""
+        computation uses, so a non-symmetric ``inertia`` (set by hand or by a
+        parametrisation) acts as its symmetric part and gradients with respect to
+        ``inertia`` are symmetric: optimiser steps from a symmetric inertia keep it
+        symmetric, though not positive definite or within the triangle inequality (project
+        or parametrise for those).  Exact for a symmetric ``inertia``."""
         return 0.5 * (self.inertia + self.inertia.mT)
 
     def M(self) -> Tensor:
@@ -381,7 +384,7 @@ class Model:
         """Per-link values ``x`` (size L along ``dim``) taken at each DoF's link (size nv):
         ``x.index_select(dim, dof_link)``, or ``x`` itself (not a copy) when every link has
         one DoF, so that ``dof_link`` is the identity."""
-        return x if self.nv == self.n_links else x.index_select(dim, self.dof_link)
+        return x if self.nv == self.n_links else select(x, dim, self.dof_link)
 
     def link_sums(self, x: Tensor, dim: int) -> Tensor:
         """Per-DoF values ``x`` (size nv along ``dim``) summed over each link's DoFs (size L),

@@ -51,6 +51,7 @@ from ._checks import (
     check_model,
     constant_tensor,
 )
+from ._indexing import select
 from .dynamics import (
     GRAVITY,
     _inverse_dynamics,
@@ -261,7 +262,7 @@ def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
         jac = _to_q_coords(jac, jet)
         if jet is not None:
             # d tau / d qddot = M J (J block-diagonal), so its inverse is J^{-1} M^{-1}
-            rows = _jet_inverse(model, q) @ Tinv.index_select(-2, jet.dofs)
+            rows = _jet_inverse(model, q) @ select(Tinv, -2, jet.dofs)
             Tinv = Tinv.index_copy(-2, jet.dofs, rows)
             out = _with_columns(psidot, jet.dofs, jet.qddot)
     # M depends on q alone: its batch may lack the dims that gravity or f_ext add
@@ -480,7 +481,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
     q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
     out = q + v
     for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
-        qt, vt = q[..., dofs], v[..., dofs]
+        qt, vt = select(q, -1, dofs), select(v, -1, dofs)
         R = so3_exp(qt[..., -3:])
         rot = so3_log(R @ so3_exp(vt[..., -3:]))
         if t == JointType.SPHERICAL:
@@ -518,7 +519,7 @@ def difference(model: Model, q0: Tensor, q1: Tensor) -> Tensor:
         out = _with_columns(out, cols, torch.remainder(out[..., cols] + math.pi, 2 * math.pi)
                             - math.pi)
     for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
-        a, b = q0[..., dofs], q1[..., dofs]
+        a, b = select(q0, -1, dofs), select(q1, -1, dofs)
         R0 = so3_exp(a[..., -3:])
         w = so3_log(R0.mT @ so3_exp(b[..., -3:]))
         if t == JointType.SPHERICAL:
