@@ -355,18 +355,19 @@ def _pair_products(model: Model, rows: Sequence[int] | None, ell: Tensor, a: Ten
 def _with_armature(model: Model, r: Tensor | None, flat: Tensor, in_place: bool) -> Tensor:
     """``flat`` (*B, n_r, 3 nv) torque rows with the rotor inertias ``d (armature_r psidot_r)
     / d psidot_r = armature_r`` added to their own ``psidot`` columns (r: the DoFs of the
-    rows, None: all): n_r entries per sample, written into ``flat`` with ``in_place`` (an
-    output buffer without autograd), else a new tensor (autograd and ``torch.func``)."""
-    nv, n_r = model.nv, flat.shape[-2]
-    at = torch.arange(n_r, device=flat.device)
+    rows, None: all): with ``in_place`` n_r entries per sample written into ``flat`` (the
+    eager output buffer, without autograd), else a new tensor with the rows of
+    ``diag(armature)`` added (autograd, ``torch.func`` and ``torch.compile``: no scatter)."""
+    nv = model.nv
+    at = torch.arange(flat.shape[-2], device=flat.device)
     dofs = at if r is None else r
-    arm = select(model.armature, -1, dofs)
+    arm = select(model.armature, -1, dofs)                                  # (*Bm, n_r)
     if in_place:
         flat[..., at, dofs + 2 * nv] += arm
         return flat
-    entries = at * (3 * nv) + 2 * nv + dofs
-    return flat.flatten(-2).index_add(-1, entries, arm.expand(flat.shape[:-2] + (n_r,))
-                                      ).unflatten(-1, flat.shape[-2:])
+    own = dofs[:, None] == torch.arange(nv, device=flat.device)             # (n_r, nv)
+    rotor = torch.where(own, arm[..., None], 0.0)                           # (*Bm, n_r, nv)
+    return torch.cat((flat[..., :2 * nv], flat[..., 2 * nv:] + rotor), -1)
 
 
 def _pair_lists(model: Model, rows: Sequence[int] | None
@@ -621,7 +622,7 @@ def _theta_columns_to_q(model: Model, q: Tensor, X: Tensor, n_rows: int = 0) -> 
             J = _blkdiag2(so3_exp(r).mT, J)
         J = J.reshape(J.shape[:-3] + (1,) * n_rows + J.shape[-3:])
         flat = idx.flatten()
-        cols = select(X, -1, flat).unflatten(-1, idx.shape)[..., None, :]  # (.., n, 1, k)
+        cols = select(X, -1, idx)[..., None, :]                           # (.., n, 1, k)
         X = _with_columns(X, flat, (cols @ J)[..., 0, :].flatten(-2))
     return X
 
@@ -1111,8 +1112,7 @@ def _vjp_to_q_coords(vjp: Jacobian, groups: list[_JetGroup]) -> Jacobian:
     out = list(vjp)
     for grp in groups:
         idx = grp.dofs.flatten()
-        vt, vp, vpd = (select(x, -1, idx).unflatten(-1, grp.dofs.shape)
-                       for x in vjp)                                    # (*B, n, k)
+        vt, vp, vpd = (select(x, -1, grp.dofs) for x in vjp)            # (*B, n, k)
         c = vp + _row_cross(vpd, grp.psi)
         a0 = vt + _row_cross(vp, grp.psi) + _row_cross(vpd, grp.psid)
         by_J = torch.stack((a0, c, vpd), -2) @ grp.J                    # (*B, n, 3, k)
