@@ -726,6 +726,33 @@ def test_frame_jacobian_matches_pinocchio_in_its_three_references(name):
         assert not frame_jacobian(model, "panda_link0", q, "world").any()
 
 
+@pytest.mark.parametrize("name", ["panda", "solo12", "floating_branched"])
+def test_link_motion_jacobian_matches_pinocchio_kinematics_derivatives(name):
+    """The twist and acceleration rows are Pinocchio's joint velocity and acceleration
+    derivatives (computeForwardKinematicsDerivatives, LOCAL), free base and spherical joints
+    included; the pose rows its joint Jacobian."""
+    if name in rb.TREES:
+        _, pm, model = rb.tree(name, seed=16)
+    else:
+        pm, model = rb.cached_pin_model(name), rb.torch_model(name)
+    q, qd, qdd = rb.random_state(model, 17)
+    J = link_motion_jacobian(model, q, qd, qdd)
+    data = pm.createData()
+    x = (rb.pin_config(model, q), rb.np64(qd), rb.np64(qdd))
+    pin.computeForwardKinematicsDerivatives(pm, data, *x)
+    pin.computeJointJacobians(pm, data, x[0])
+    for link in range(model.n_links):
+        j = link + 1
+        v_dq, v_dv = pin.getJointVelocityDerivatives(pm, data, j, pin.LOCAL)
+        _, a_dq, a_dv, a_da = pin.getJointAccelerationDerivatives(pm, data, j, pin.LOCAL)
+        want = [(J.dq[link, :6], pin.getJointJacobian(pm, data, j, pin.LOCAL)),
+                (J.dq[link, 6:12], v_dq), (J.dqd[link, 6:12], v_dv),
+                (J.dq[link, 12:], a_dq), (J.dqd[link, 12:], a_dv), (J.dqdd[link, 12:], a_da)]
+        for got, ref in want:
+            close(got, ref, 1e-13)
+        assert not J.dqdd[link, 6:12].any()
+
+
 def test_frame_jacobian_in_q_coordinates_is_the_derivative_of_the_frame_position():
     """coords="q": the local_world_aligned linear rows are jacrev of the world position of
     the frame w.r.t. q (free root and spherical joints: rotation-vector entries)."""

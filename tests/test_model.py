@@ -85,6 +85,50 @@ def test_from_pinocchio_carries_the_armature_and_warns_of_gravity():
         Model.from_pinocchio(pm)
 
 
+def test_from_pinocchio_refuses_the_inertias_model_builder_refuses():
+    """Pinocchio stores any inertia; the conversion applies ModelBuilder's rule (a negative
+    mass always, the triangle inequality unless check_inertia=False)."""
+    pm = rb.pin_model("ur5")
+    pm.inertias[3] = pin.Inertia(1.0, np.zeros(3), np.diag([1.0, 1.0, 5.0]))
+    with pytest.raises(ValueError, match="from_pinocchio: joint 'elbow_joint': inertia is not "
+                                         "physically consistent: .*triangle inequality"):
+        Model.from_pinocchio(pm)
+    model = Model.from_pinocchio(pm, check_inertia=False)
+    close(model.inertia[2], np.diag([1.0, 1.0, 5.0]), 0)
+    pm.inertias[3] = pin.Inertia(-1.0, np.zeros(3), np.eye(3))
+    for check in (True, False):
+        with pytest.raises(ValueError, match="joint 'elbow_joint': mass must be >= 0, got -1"):
+            Model.from_pinocchio(pm, check_inertia=check)
+    with pytest.raises(TypeError, match="check_inertia"):
+        Model.from_pinocchio(pm, check_inertia="yes")
+
+
+def test_model_builder_accepts_valid_inertias_rounded_to_float32():
+    """The symmetry and triangle checks allow 1e-6 of the largest entry or moment: a thin
+    plate (Izz = Ixx + Iyy) and a rotated inertia, both computed in float32, pass (they did
+    not at 1e-9); a negative moment is still refused beyond 1e-12 (it would make the mass
+    matrix indefinite)."""
+    R = torch.linalg.matrix_exp(torch.tensor([[0.0, -0.3, 0.2], [0.3, 0.0, -0.1],
+                                              [-0.2, 0.1, 0.0]]))
+    plate = torch.diag(torch.tensor([0.1, 0.2, 0.3]))                    # float32
+    rotated = R @ torch.diag(torch.tensor([0.02, 0.03, 0.04])) @ R.T     # float32, asymmetric
+    assert (rotated - rotated.T).abs().max() > 1e-9 * rotated.abs().max()
+    for inertia in (plate, plate.double(), rotated, rotated.numpy()):
+        b = ModelBuilder()
+        b.add_root("base")
+        b.add_joint("j", "base", "l", "revolute", mass=1.0, inertia=inertia)
+        close(b.build().inertia[0], (torch.as_tensor(inertia).double() + torch.as_tensor(
+            inertia).double().T) / 2, 0)
+    b = ModelBuilder()
+    b.add_root("base")
+    with pytest.raises(ValueError, match="triangle inequality"):
+        b.add_joint("j", "base", "l", "revolute", mass=1.0,
+                    inertia=torch.diag(torch.tensor([0.1, 0.2, 0.3 + 1e-5])))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        b.add_joint("j", "base", "l", "revolute", mass=1.0,
+                    inertia=torch.diag(torch.tensor([1.0, 1.0, -5e-7], dtype=F64)))
+
+
 @pytest.mark.filterwarnings("ignore:URDF links without <inertial>")
 @pytest.mark.parametrize("name", ["ur5", "solo12", "talos_reduced"])
 def test_from_urdf_matches_pinocchio(name):

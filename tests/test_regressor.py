@@ -14,7 +14,7 @@ import robots as rb
 import torch
 from torch.func import jacfwd
 
-from torchcmtm import Model, ModelBuilder, inverse_dynamics
+from torchcmtm import Model, ModelBuilder, check_finite, inverse_dynamics
 from torchcmtm.regressor import (
     _random_states,
     base_columns,
@@ -81,6 +81,28 @@ def test_inertia_from_parameters_round_trip():
     close(inertia, torch.diag(torch.tensor([1.0, 2.0, 3.0], dtype=F64)).expand(2, 3, 3), 0)
     with pytest.raises(ValueError, match="10 L"):
         inertia_from_parameters(torch.zeros(7, dtype=F64))
+
+
+def test_inertia_from_parameters_inverts_negative_masses_and_copies():
+    """Least-squares estimates can have negative masses: com = h / m still inverts them, so
+    the model they build reproduces ``Y pi`` (before, h was dropped for m <= 0); a massless
+    link with a first moment is refused under check_finite; the mass is not a view of pi."""
+    model = rb.torch_model("panda")
+    pi = inertial_parameters(model).clone()
+    pi[30], pi[40] = -0.5, -1e-3                                 # masses of links 3 and 4
+    back = model.replace(**dict(zip(("mass", "com", "inertia"), inertia_from_parameters(pi))))
+    close(inertial_parameters(back), pi, 1e-13)
+    q, qd, qdd = _random_states(model, 3, torch.Generator().manual_seed(0))
+    Y = joint_torque_regressor(model, q, qd, qdd)
+    close(inverse_dynamics(back, q, qd, qdd).tau, Y @ pi, 1e-12)
+    m = inertia_from_parameters(pi)[0]
+    m.add_(1.0)
+    assert pi[30] == -0.5
+    massless = torch.zeros(10, dtype=F64)
+    massless[1] = 0.1
+    inertia_from_parameters(massless)                            # h dropped, as documented
+    with check_finite(), pytest.raises(ValueError, match="mass 0 has a nonzero first"):
+        inertia_from_parameters(massless)
 
 
 def test_link_regressor_is_the_rigid_body_equation():
@@ -315,6 +337,28 @@ def test_base_parameters_of_a_planar_two_link_arm(gravity):
     single = base_parameters(model.to(torch.float32), gravity=g[gravity])   # float64 inside
     assert single.independent.tolist() == bp.independent.tolist()
     assert single.beta.dtype == F64
+    moved = bp.to(torch.float32)                         # to(device) moves all three
+    assert moved.beta.dtype == torch.float32 and moved.independent.dtype == torch.int64
+    close(moved.reduce(pi.float()), bp.reduce(pi), 1e-6)
+    assert torch.equal(bp.to("cpu", dtype=torch.float32).beta, moved.beta)
+    for bad in (torch.int64, "float32"):
+        with pytest.raises(TypeError, match="floating-point torch.dtype"):
+            bp.to(dtype=bad)
+
+
+def test_base_parameters_draw_and_index_on_the_cpu_under_another_default_device():
+    """The random states and the column indices are made on the CPU, as documented, also
+    when torch.set_default_device names another device (the default would mix devices)."""
+    model = rb.torch_model("ur5")
+    want = base_parameters(model, generator=torch.Generator().manual_seed(3))
+    torch.set_default_device("meta")
+    try:
+        got = base_parameters(model, generator=torch.Generator().manual_seed(3))
+    finally:
+        torch.set_default_device(None)
+    assert torch.equal(got.independent, want.independent)
+    assert torch.equal(got.dependent, want.dependent)
+    close(got.beta, want.beta, 1e-12)
 
 
 @pytest.mark.parametrize("name", ["panda", "solo12", "talos_reduced"])

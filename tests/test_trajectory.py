@@ -376,6 +376,22 @@ def test_float32_module():
     _check_constraints(f32, cons, atol=1e-4)
 
 
+def test_float32_module_takes_float64_times_at_their_precision():
+    """Late sample times (t0 = 1000 s): the knot parameter of float64 times is computed in
+    float64 and only the bases are rounded to float32, so q keeps float32's relative digits
+    (before, the times were rounded first: 3.4e-4 relative on q, 8.8e-4 on qdd)."""
+    init = torch.randn(24, 3, generator=_gen(12), dtype=F64)
+    ref = BSplineTrajectory(24, 3, t0=1000.0, init=init)
+    f32 = BSplineTrajectory(24, 3, t0=1000.0, init=init, dtype=torch.float32)
+    t = torch.linspace(1000.0, ref.t_end - 0.02, 100, dtype=F64) + 0.0123
+    for a, b in zip(f32(t), ref(t)):
+        assert a.dtype == torch.float32
+        # measured 1.3e-7, 1.1e-7, 1.0e-7 of the largest entry (before: 3e-4, 4e-4, 6e-4)
+        b = b.detach()
+        torch.testing.assert_close(a.detach().double(), b, rtol=0,
+                                   atol=2e-6 * float(b.abs().max()))
+
+
 def test_to_and_state_dict_round_trip():
     cons = [(0.0, 1, 0.0), (0.0, 0, 1.0)]
     init = torch.randn(12, 3, generator=_gen(11), dtype=F64)

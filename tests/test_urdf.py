@@ -397,7 +397,7 @@ INVALID = {
     "nan_inertia": (two_links(ixy="nan"), "link 'b' <inertia>: expected finite"),
     "negative_mass": (robot(link("a", mass="-0.1")), "link 'a': mass must be >= 0"),
     "not_psd": (two_links(ixy="2"), "link 'b': inertia matrix must be positive semi-definite"),
-    # within the triangle rule's slack (1e-9 relative), outside the PSD tolerance (1e-12)
+    # within the triangle rule's slack (1e-6 relative), outside the PSD tolerance (1e-12)
     "slightly_negative_moment": (two_links(ixx="-1e-10"),
                                  "link 'b': inertia matrix must be positive semi-definite"),
     "triangle": (two_links(izz="2.001"), "link 'b': principal moments .* triangle inequality"),

@@ -37,12 +37,13 @@ def check_finite(enabled: bool = True) -> Iterator[None]:
         _CHECK_FINITE[0] = previous
 
 
-def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "qd", "qdd")
-             ) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
+def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "qd", "qdd"),
+             expand: bool = False) -> tuple[Tensor, Tensor, Tensor, torch.Size]:
     """Validate ``q (*B, nq)``, ``qd``, ``qdd (*B, nv)`` against ``model``.
 
     Missing ``qd``/``qdd`` are zeros; ``names`` are the caller's argument names, used in the
-    messages.  Returns the tensors and the broadcast batch shape.  Raises TypeError for a
+    messages.  Returns the tensors (with ``expand``, views expanded to the batch shape) and
+    the broadcast batch shape, which includes the model's parameter batch.  Raises TypeError for a
     ``model`` that is not a :class:`~torchcmtm.Model`, non-tensors and wrong dtypes/devices,
     ValueError for wrong shapes.
     """
@@ -60,6 +61,8 @@ def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "q
             f"{', '.join(given)} and the model's parameters have batch shapes that do not "
             "broadcast: " + ", ".join(f"{n} {tuple(shapes[n].shape[:-1])}" for n in given)
             + f", model {tuple(model.param_batch)}") from None
+    if expand:
+        q, qd, qdd = (x.expand(batch + x.shape[-1:]) for x in (q, qd, qdd))
     return q, qd, qdd, batch
 
 
@@ -207,6 +210,8 @@ def index_list(name: str, x, n: int, by_name: Callable[[str], int], of: str = "i
         except KeyError as e:
             raise KeyError(f"{arg}: {e.args[0]}") from None
 
+    if isinstance(x, Tensor) and x.device.type != "cpu":
+        x = x.cpu()                # read on the host: one copy, not one sync per entry
     ndim = getattr(x, "ndim", None)
     if isinstance(x, str) or (ndim == 0 if ndim is not None else hasattr(type(x), "__index__")):
         return [look_up(name, x) if isinstance(x, str) else as_index(name, x, n, of)]
@@ -273,3 +278,28 @@ def constant_tensor(x, dtype: torch.dtype, device: torch.device) -> Tensor:
         return torch.as_tensor(x, dtype=dtype, device=device)
     key = (tuple((type(v), repr(v)) for v in x), dtype, device)
     return _SEQUENCES.get(key, lambda: torch.tensor(x, dtype=dtype, device=device))
+
+
+INERTIA_RTOL = 1e-6
+"""Relative tolerance of the inertia's symmetry (times its largest entry) and triangle
+inequality (times its largest principal moment): about 8 float32 roundings, so that valid
+inertias stored in float32 (or printed from it) pass, e.g. a thin plate's ``Izz = Ixx +
+Iyy``.  Neither slack can make a mass matrix indefinite (the symmetric part is used);
+positive semi-definiteness is held to 1e-12, as a negative moment could."""
+
+
+def inertia_problem(inertia) -> str | None:
+    """Why the symmetric inertia ``(3, 3)`` (array-like) about the COM is physically
+    inconsistent (a principal moment below ``-1e-12`` times the largest, or principal
+    moments that violate the triangle inequality beyond :data:`INERTIA_RTOL`), None if it is
+    not.  The rule of :func:`~torchcmtm.urdf.read_urdf`, :class:`~torchcmtm.ModelBuilder`
+    and :meth:`~torchcmtm.Model.from_pinocchio`."""
+    moments = np.linalg.eigvalsh(np.asarray(inertia, dtype=np.float64))
+    scale = float(np.abs(moments).max())
+    if moments[0] < -1e-12 * scale:
+        return ("inertia matrix must be positive semi-definite, "
+                f"found principal moments {moments.tolist()}")
+    if moments[2] > moments[0] + moments[1] + INERTIA_RTOL * scale:
+        return (f"principal moments of inertia {moments.tolist()} violate the triangle "
+                "inequality (each must be <= the sum of the other two)")
+    return None

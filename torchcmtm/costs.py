@@ -8,8 +8,10 @@ Every penalty returns a scalar (sum over all elements) with ``reduction="sum"`` 
 unreduced per-element tensor with ``reduction="none"``.  For tensors on an accelerator no
 function synchronises with the host: validations that need tensor values run only for Python
 numbers and CPU tensors, and not under ``torch.compile`` (where they would be data-dependent
-guards and graph breaks), and Python numbers enter the arithmetic as scalars.  Pass ``pairs`` as
-an int64 tensor on the points' device to avoid a host-to-device copy per call.  NaN points and
+guards and graph breaks), and Python numbers enter the arithmetic as scalars.  Tensor operands
+(bounds, targets, weights) are converted to the dtype and device of the value they act on
+(``x``, ``p``, the distances): give them on that device to avoid a copy per call, and so
+``pairs``, as an int64 tensor on the points' device.  NaN points and
 values propagate as NaN; under :func:`~torchcmtm.check_finite` NaN or Inf in them raise
 (``x``, ``p``, a tensor ``target``, ``points``), which reads their values.
 """

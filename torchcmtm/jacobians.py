@@ -421,6 +421,12 @@ def _masked(mask: Tensor, x: Tensor) -> Tensor:
     return torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
+def _on_ancestor_columns(model: Model, sel: Tensor, x: Tensor) -> Tensor:
+    """``x (*B, n, k, 3 nv)`` of links ``sel`` with 0 in the columns (of all three blocks) of
+    the DoFs whose link is not in ``P^(j)``, link j and its ancestors (eq. 33)."""
+    return _masked(model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :], x)
+
+
 # --- coordinate maps (docs/equations.md sec. 6) ---------------------------------------------
 
 
@@ -707,8 +713,7 @@ def _link_motion(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
     R, p = select(wm.R, -3, sel), select(wm.p, -2, sel)
     v = A_inv_vec(R, p, select(wm.nu, -2, sel))
     dx = local_variation(R, p, v, C)
-    mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
-    jac = _split(_masked(mask, dx))
+    jac = _split(_on_ancestor_columns(model, sel, dx))
     return (_to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac), v
 
 
@@ -752,12 +757,14 @@ def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
     the world: all 0), moved to the reference point and axes.  Only the link poses are
     computed.  ``coords="q"``: columns w.r.t. the entries of q (``J_f J`` with the ``J`` of
     :func:`coordinate_jet`), so that the ``local_world_aligned`` linear rows are ``d p_f /
-    dq``.
+    dq``.  ``"local"`` equals ``frame_motion_jacobian(...).dq[..., :6, :]`` (itself the
+    ``jacfwd`` of the frames' pose tangent), and with ``coords="q"`` the first three rows of
+    ``"local_world_aligned"`` are ``jacrev`` of ``frame_motion(model,
+    forward_kinematics(model, q), frames).p`` w.r.t. q.
     """
     _check_coords(coords)
     check_choice("reference", reference, REFERENCES)
-    q, _, _, batch = as_state(model, q)                      # with the parameters' batch
-    q = q.expand(batch + q.shape[-1:])
+    q = as_state(model, q, expand=True)[0]                   # with the parameters' batch
     R, p, _, p_rel = link_poses(model, q, centred=True)    # about the first link's origin
     Rf, pf, frame_links = frame_placements(model, frames)
     dev = model.device
@@ -843,8 +850,7 @@ def _to_local_wrench(wm: WorldMotion, sel: Tensor, W: Tensor) -> Tensor:
 def _pair_blocks(model: Model, sel: Tensor, H: Tensor, C: Tensor) -> Tensor:
     """``H_j C = G_j rho2 + 2 M_j rho3`` for links ``sel`` on their ancestor pairs, world
     frame; H (*B, L, 6, 9), C (*B, 9, 3nv) -> (*B, n, 6, 3nv)."""
-    mask = model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :]
-    return _masked(mask, select(H, -3, sel) @ C.unsqueeze(-3))
+    return _on_ancestor_columns(model, sel, select(H, -3, sel) @ C.unsqueeze(-3))
 
 
 def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
@@ -1054,6 +1060,8 @@ def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, g
     are its world axis times its link's matrix.
 
     Args:
+        qd, qdd: (*B, nv), or None for zeros, as in :func:`torque_jacobian`, but required
+            arguments here (``grad`` follows them).
         grad: (*B, nv) weights of the torque rows.  Other arguments as
             :func:`torque_jacobian`.
 

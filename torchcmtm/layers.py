@@ -325,12 +325,14 @@ def _torques_and_state(model: Model, coords: str, q: Tensor, qd: Tensor, qdd: Te
 class InverseDynamicsFunction(torch.autograd.Function):
     """``tau`` (or ``(tau, f_joint)``) with the analytical vector-Jacobian product as backward.
 
-    ``apply(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params)``: ``params`` are
-    ``model``'s tensors in :data:`PARAMS` order, passed so that autograd sees them; use
-    :func:`inverse_dynamics_ad`, which fills them in.  Backward: ``grad_x = g @ dy/dx`` for
-    x in (q, qd, qdd): for torques alone the O(N) analytical vector-Jacobian product
-    (:func:`~torchcmtm.jacobians.torque_vjp`, :func:`_state_vjp`), with joint wrenches one
-    batched Jacobian evaluation (:func:`_state_jacobian`); the
+    ``apply(model, coords, wrenches, q, qd, qdd, gravity, f_ext, *params)``, with q (*B, nq),
+    qd, qdd (*B, nv), gravity (3,), (*B, 3) or None, f_ext (*B, L, 6) or None, returns
+    ``(tau (*B, nv), *state)`` (the state below) or, with ``wrenches``, ``(tau, f_joint (*B,
+    L, 6))``; ``params`` are ``model``'s tensors in :data:`PARAMS` order, passed so that
+    autograd sees them; use :func:`inverse_dynamics_ad`, which fills them in.  Backward:
+    ``grad_x = g @ dy/dx`` for x in (q, qd, qdd): for torques alone the O(N) analytical
+    vector-Jacobian product (:func:`~torchcmtm.jacobians.torque_vjp`, :func:`_state_vjp`),
+    with joint wrenches one batched Jacobian evaluation (:func:`_state_jacobian`); the
     gradients of ``gravity``, ``f_ext`` and the model parameters, when they need one, are a
     ``torch.func.vjp`` of the forward (plain autograd, one extra forward/backward pass).
     In both coords the gradient of q is w.r.t. its entries (rotation vectors), as autograd's.

@@ -43,7 +43,15 @@ import torch
 from torch import Tensor
 
 from ._cache import SharedCache
-from ._checks import as_index, as_real, caller_stacklevel, check_flag, check_floating
+from ._checks import (
+    INERTIA_RTOL,
+    as_index,
+    as_real,
+    caller_stacklevel,
+    check_flag,
+    check_floating,
+    inertia_problem,
+)
 from ._indexing import select
 from .spatial import (
     A_matrix,
@@ -80,7 +88,9 @@ _TYPE_NAMES = {
 
 @dataclass(frozen=True, eq=False)
 class Frame:
-    """A named frame rigidly attached to link ``link`` (-1: the world) at ``(R, p)``.
+    """A named frame rigidly attached to link ``link`` (-1: the world) at ``(R, p)``: its
+    rotation ``R (3, 3)`` and origin ``p (3,)`` in the link frame (in the world frame for
+    link -1), of the model's dtype and device.
 
     Compared by identity (its tensors have no single truth value)."""
 
@@ -607,7 +617,7 @@ class Model:
         return b.build()
 
     @classmethod
-    def from_pinocchio(cls, pin_model) -> Model:
+    def from_pinocchio(cls, pin_model, check_inertia: bool = True) -> Model:
         """Convert a ``pinocchio.Model`` (float64).
 
         Supported joints: revolute about X/Y/Z, unaligned and unbounded (continuous)
@@ -619,6 +629,10 @@ class Model:
         ``pin_model.armature`` becomes :attr:`armature`.  ``pin_model.gravity`` is not part
         of a :class:`Model` (the functions take ``gravity=``): a non-default one raises a
         :class:`UserWarning` that says so.
+
+        Pinocchio accepts any inertia; here, as in :class:`ModelBuilder`, a negative mass
+        raises ValueError and so (unless ``check_inertia=False``) does an inertia that is not
+        positive semi-definite or violates the triangle inequality.
         """
         import numpy as np
         import pinocchio as pin
@@ -626,6 +640,7 @@ class Model:
         if not isinstance(pin_model, pin.Model):
             raise TypeError(f"from_pinocchio: pin_model must be a pinocchio.Model, got "
                             f"{type(pin_model).__name__}")
+        _check_bool("from_pinocchio", "check_inertia", check_inertia)
         names, parents, types, axes, Rs, ps, masses, coms, inertias, cont = ([] for _ in
                                                                              range(10))
         lower, upper, vlim, tlim = [], [], [], []
@@ -675,6 +690,7 @@ class Model:
             Rs.append(np.array(M.rotation))
             ps.append(np.array(M.translation))
             Y = pin_model.inertias[i]
+            _check_pinocchio_inertia(pin_model.names[i], Y, check_inertia)
             masses.append(Y.mass)
             coms.append(np.array(Y.lever))
             inertias.append(np.array(Y.inertia))
@@ -738,6 +754,20 @@ def _check_bool(where: str, arg: str, x) -> None:
     check_flag(f"{where}: {arg}", x)
 
 
+def _check_pinocchio_inertia(joint: str, Y, check_inertia: bool) -> None:
+    """ValueError for a ``pinocchio.Inertia`` ``Y`` of joint ``joint`` that
+    :class:`ModelBuilder` would refuse: a negative mass, or (with ``check_inertia``) an
+    inertia about the COM that :func:`~torchcmtm._checks.inertia_problem` finds
+    inconsistent."""
+    where = f"from_pinocchio: joint {joint!r}"
+    if not Y.mass >= 0:
+        raise ValueError(f"{where}: mass must be >= 0, got {Y.mass}")
+    problem = inertia_problem(Y.inertia) if check_inertia else None
+    if problem is not None:
+        raise ValueError(f"{where}: inertia is not physically consistent: {problem}; "
+                         "pass check_inertia=False to accept it")
+
+
 def _array(where: str, arg: str, x, shape: tuple[int, ...]) -> Tensor:
     """``x`` (a sequence, NumPy array or tensor of real numbers) as a new float64 tensor of
     ``shape`` with finite entries."""
@@ -792,9 +822,12 @@ class ModelBuilder:
 
     Every argument is checked when it is given (ValueError/TypeError naming it): vectors
     ``(3,)`` and matrices ``(3, 3)`` finite, ``R`` a rotation (``R^T R = I``, ``det R = 1``
-    within 1e-6), ``mass >= 0``, ``inertia`` symmetric, positive semi-definite and obeying the
-    triangle inequality (the rule of :func:`~torchcmtm.urdf.read_urdf`; ``check_inertia=False``
-    accepts inertias that fail the last two), ``lower <= upper``, limits ``>= 0``; ``axis``
+    within 1e-6), ``mass >= 0``, ``inertia`` symmetric (to 1e-6 of its largest entry),
+    positive semi-definite (to 1e-12 of its largest principal moment) and obeying the
+    triangle inequality (to 1e-6 of it: the float32 rounding of a valid inertia, such as a
+    thin plate's, passes), the rule of :func:`~torchcmtm.urdf.read_urdf`
+    (``check_inertia=False`` accepts inertias that fail the last two); ``lower <= upper``,
+    limits ``>= 0``; ``axis``
     finite for every type (or None where unused), and non-zero for revolute and prismatic
     joints, the only ones that use it.
     """
@@ -825,14 +858,11 @@ class ModelBuilder:
         else:
             I_c = _array(where, "inertia", inertia, (3, 3))
             scale = float(I_c.abs().max())
-            if float((I_c - I_c.mT).abs().max()) > 1e-9 * scale:
+            if float((I_c - I_c.mT).abs().max()) > INERTIA_RTOL * scale:
                 raise ValueError(f"{where}: inertia must be a symmetric matrix, got "
                                  f"{I_c.tolist()}")
             if self.check_inertia:
-                from .urdf import _inertia_problem
-
-                problem = _inertia_problem(tuple(float(I_c[i, j]) for i, j in
-                                                ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))))
+                problem = inertia_problem((I_c + I_c.mT) / 2)
                 if problem is not None:
                     raise ValueError(f"{where}: inertia is not physically consistent: "
                                      f"{problem}; build with ModelBuilder(check_inertia=False) "

@@ -36,7 +36,15 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_real, as_state, check_floating, check_int, check_model, check_values
+from ._checks import (
+    _CHECK_FINITE,
+    as_real,
+    as_state,
+    check_floating,
+    check_int,
+    check_model,
+    check_values,
+)
 from .dynamics import GRAVITY
 from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
 from .model import Model
@@ -109,19 +117,29 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``(mass (*, L), com (*, L, 3), inertia about the CoM (*, L, 3, 3))`` from pi (*, 10 L).
 
     The inverse of :func:`inertial_parameters` (``model.replace(mass=..., com=...,
-    inertia=...)`` takes the result).  Links with ``m <= 0`` get ``com = 0`` and
-    ``inertia = I`` (about the origin).  Physical consistency is not checked.  ``pi`` is a
-    floating-point tensor (the outputs have its dtype).
+    inertia=...)`` takes the result) for any nonzero mass, negative ones included
+    (``com = h / m``, as least-squares estimates can have), up to rounding that grows like
+    ``eps |h|^2 / |m|`` for tiny masses.  Links with ``m = 0`` get
+    ``com = 0`` and ``inertia = I`` (about the origin), which holds only if their first
+    moment ``h`` is 0: a massless link cannot have one (ValueError under
+    :func:`~torchcmtm.check_finite`, otherwise ``h`` is dropped).  There the gradient w.r.t.
+    ``h`` is 0 (``com = h / m`` has no derivative at ``m = 0``); to fit ``pi`` from a massless
+    start, differentiate the torques ``Y pi`` of :func:`joint_torque_regressor` instead,
+    which are linear in ``pi``.  Physical consistency is not checked.  ``pi`` is a
+    floating-point tensor (the outputs have its dtype; new tensors, never views of it).
     """
     check_floating("pi", pi, "(*, 10 L) with L >= 1")
     check_values("pi", pi)
     p = pi.unflatten(-1, (-1, 10))
-    m, h, s = p[..., 0], p[..., 1:4], p[..., 4:]
+    m, h, s = p[..., 0].clone(), p[..., 1:4], p[..., 4:]
     I = torch.stack((s[..., 0], s[..., 1], s[..., 3], s[..., 1], s[..., 2], s[..., 4],
                      s[..., 3], s[..., 4], s[..., 5]), dim=-1).unflatten(-1, (3, 3))
-    pos = m > 0
-    safe = torch.where(pos, m, torch.ones_like(m))
-    c = torch.where(pos[..., None], h / safe[..., None], torch.zeros_like(h))
+    massive = m != 0
+    if _CHECK_FINITE[0] and bool(((h != 0).any(-1) & ~massive).any()):
+        raise ValueError("pi: a link of mass 0 has a nonzero first moment mc, which no "
+                         "(mass, com, inertia) can represent (check_finite is enabled)")
+    safe = torch.where(massive, m, torch.ones_like(m))
+    c = torch.where(massive[..., None], h / safe[..., None], torch.zeros_like(h))
     C = skew(c)
     return m, c, I - m[..., None, None] * (C.mT @ C)
 
@@ -189,12 +207,27 @@ class BaseParameters(NamedTuple):
     ``Y pi = Y_b pi_b`` with ``Y_b = Y[..., independent]`` and
     ``pi_b = pi[independent] + beta @ pi[dependent]``.  A dependent column with a zero beta
     column does not act at all (e.g. the mass of a fixed arm's first link, whose origin
-    does not move).
+    does not move).  :meth:`reduce` moves the indices and ``beta`` to the device of its
+    argument and ``beta`` to its dtype, :meth:`columns` the independent indices to its
+    argument's device, at each call; after :meth:`to` with that device and dtype the calls
+    copy nothing.
     """
 
     independent: Tensor
     dependent: Tensor
     beta: Tensor
+
+    def to(self, device: torch.device | str | torch.dtype | None = None,
+           dtype: torch.dtype | None = None) -> BaseParameters:
+        """The same base parameters with all three tensors on ``device`` and ``beta`` of
+        floating ``dtype`` (None: unchanged); as with ``Tensor.to``, a dtype may be given
+        alone as the first argument."""
+        if isinstance(device, torch.dtype) and dtype is None:
+            device, dtype = None, device
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")
+        return BaseParameters(self.independent.to(device), self.dependent.to(device),
+                              self.beta.to(device=device, dtype=dtype))
 
     def _check(self, name: str, x: Tensor) -> None:
         n = self.independent.numel() + self.dependent.numel()
@@ -231,6 +264,8 @@ def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
     |W_d[:, j]|`` is zero.  The result is that of the states stacked in W: states that do
     not excite a combination leave it out; :func:`base_parameters` samples generic states
     (Gautier, "Numerical calculation of the base inertial parameters of robots", 1991).
+    A W with NaN or Inf entries is refused (ValueError) whether or not
+    :func:`~torchcmtm.check_finite` is on: the choice of columns reads its values.
     """
     if not isinstance(W, Tensor) or W.dtype not in (torch.float32, torch.float64):
         got = f"a {W.dtype} tensor" if isinstance(W, Tensor) else type(W).__name__
@@ -247,7 +282,7 @@ def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
     if not bool(torch.isfinite(d).all()):
         raise ValueError("W contains NaN or Inf values")
     keep = (d > tol * d.max()).cpu()
-    idx = torch.arange(W.shape[1])
+    idx = torch.arange(W.shape[1], device="cpu")          # the indices are kept on the CPU
     ib, id_ = idx[keep], idx[~keep]
     Wb, Wd = W[:, ib.to(W.device)], W[:, id_.to(W.device)]
     beta = torch.linalg.lstsq(Wb, Wd).solution
@@ -266,8 +301,8 @@ def _random_states(model: Model, n: int, generator: torch.Generator | None
     finite = torch.isfinite(lo) & torch.isfinite(hi)
     lo = torch.where(finite, lo, -math.pi)
     hi = torch.where(finite, hi, math.pi)
-    u = torch.rand(n, model.nv, generator=generator, dtype=model.dtype)
-    qd, qdd = torch.randn(2, n, model.nv, generator=generator, dtype=model.dtype)
+    u = torch.rand(n, model.nv, generator=generator, dtype=model.dtype, device="cpu")
+    qd, qdd = torch.randn(2, n, model.nv, generator=generator, dtype=model.dtype, device="cpu")
     return tuple(x.to(model.device) for x in (lo + (hi - lo) * u, qd, qdd))
 
 

@@ -159,8 +159,7 @@ def coriolis_matrix(model: Model, q: Tensor, qd: Tensor) -> Tensor:
     nothing.  q (*B, nq), qd (*B, nv).
     """
     check_given("qd", qd, "of joint velocities (*B, nv)")
-    q, qd, _, batch = as_state(model, q, qd)                  # with the parameters' batch
-    q, qd = q.expand(batch + q.shape[-1:]), qd.expand(batch + qd.shape[-1:])
+    q, qd, _, _ = as_state(model, q, qd, expand=True)         # with the parameters' batch
     wm = world_motion(model, q, qd, torch.zeros_like(qd), None)
     H = model.per_dof(_composite(model, wm.R, wm.p, wm.nu)[0], -3)   # (*B, nv, 6, 9)
     Mh, Gr = 0.5 * H[..., 3:], H[..., :3]        # M^ and the right half of G^ (its left is 0)
@@ -477,8 +476,7 @@ def integrate(model: Model, q: Tensor, v: Tensor) -> Tensor:
     q: (*B, nq), v: (*B, nv) -> (*B, nq).
     """
     check_given("v", v, "of tangent increments (*B, nv)")
-    q, v, _, batch = as_state(model, q, v, names=("q", "v", "qdd"))
-    q, v = q.expand(batch + q.shape[-1:]), v.expand(batch + v.shape[-1:])
+    q, v, _, _ = as_state(model, q, v, names=("q", "v", "qdd"), expand=True)
     out = q + v
     for t, dofs in model.rotvec_groups:                              # dofs (n, nv_t)
         qt, vt = select(q, -1, dofs), select(v, -1, dofs)
@@ -510,8 +508,7 @@ def difference(model: Model, q0: Tensor, q1: Tensor) -> Tensor:
     """
     check_model(model)
     _tensor("q1", q1, model, model.nq, configuration=True)          # Pinocchio's size: a hint
-    q0, q1, _, batch = as_state(model, q0, q1, names=("q0", "q1", "qdd"))   # nq == nv
-    q0, q1 = q0.expand(batch + q0.shape[-1:]), q1.expand(batch + q1.shape[-1:])
+    q0, q1, _, _ = as_state(model, q0, q1, names=("q0", "q1", "qdd"), expand=True)
     out = q1 - q0
     wrapped = [model.v_start[i] for i, c in enumerate(model.continuous) if c]
     if wrapped:
@@ -534,7 +531,8 @@ def difference(model: Model, q0: Tensor, q1: Tensor) -> Tensor:
 def _check_dt(model: Model, dt):
     """``dt`` of :func:`rollout`: a positive finite real number (as a float), or a 0-d
     floating-point tensor of the model's dtype, on its device or the CPU (values read under
-    check_finite only)."""
+    check_finite only); a CPU one that needs a gradient is moved to the model's device, so
+    that the backward of each step does not copy its gradient to the host."""
     if isinstance(dt, Tensor):
         if dt.ndim != 0 or not dt.is_floating_point():
             raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
@@ -547,7 +545,7 @@ def _check_dt(model: Model, dt):
         if _CHECK_FINITE[0] and not bool(torch.isfinite(dt) & (dt > 0)):
             raise ValueError(f"dt must be positive and finite, got {float(dt)} (check_finite "
                              "is enabled)")
-        return dt
+        return dt.to(model.device) if dt.requires_grad else dt
     if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
         raise TypeError(f"dt must be a positive number or a 0-d floating-point tensor, got "
                         f"{dt!r}")

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ._cache import SharedCache
 from ._checks import as_real, check_int
 
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
@@ -138,6 +139,9 @@ def _check_interval(t: Tensor, n_seg: int, t0: float, spacing: float) -> None:
         )
 
 
+_COEFFICIENTS = SharedCache(64)          # (degree, derivative, dtype, device) -> coefficients
+
+
 def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, derivative: int
            ) -> Tensor:
     """Unchecked core of :func:`bspline_basis`.  Times within the rounding tolerance
@@ -155,7 +159,8 @@ def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, deri
     powers = [torch.ones_like(u)]
     for _ in range(n_pow - 1):
         powers.append(powers[-1] * u)
-    coeff = torch.tensor(_local_coefficients(degree, derivative), dtype=t.dtype, device=t.device)
+    coeff = _COEFFICIENTS.get((degree, derivative, t.dtype, t.device), lambda: torch.tensor(
+        _local_coefficients(degree, derivative), dtype=t.dtype, device=t.device))
     local = torch.stack(powers, dim=-1) @ coeff.T
     if derivative:
         local = local * float(spacing) ** (-derivative)
@@ -444,9 +449,12 @@ class BSplineTrajectory(nn.Module):
         # checked at t's own precision: a float32 end time such as 0.6f (0.6000000238) is
         # an end time, not past it, on a float64 trajectory
         _check_interval(t, self.n_basis - self.degree, self.t0, self.spacing)
-        tt = t.to(dtype=dtype, device=device)
-        mats = tuple(_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r)
-                     for r in range(3))
+        # the knot parameter (t - t0) / spacing in the finer of the two precisions, on t's
+        # device: float64 times keep their digits on a float32 trajectory (long or late
+        # intervals), also where the module's device has no float64
+        tt = t.to(dtype=torch.promote_types(t.dtype, dtype))
+        mats = tuple(_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r).to(
+            dtype=dtype, device=device) for r in range(3))
         # not stored from inference mode: inference tensors could not be saved for backward
         if not t.requires_grad and not torch.is_inference_mode_enabled():
             self._cache = (t, *key, mats)

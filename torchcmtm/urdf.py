@@ -16,14 +16,13 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from lxml import etree
 from pytorch_kinematics.urdf_parser_py import xml_reflection as _xml_reflection
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _xml_core
 from pytorch_kinematics.urdf_parser_py.xml_reflection.core import Path
 
-from ._checks import caller_stacklevel, check_choice, check_flag
+from ._checks import caller_stacklevel, check_choice, check_flag, inertia_problem
 
 __all__ = ["URDFError", "URDFJoint", "URDFLink", "URDFTree", "read_urdf", "SUPPORTED_JOINT_TYPES"]
 
@@ -268,26 +267,10 @@ def _link(link: Any, check_inertia: bool, bad_inertia: list[str]) -> URDFLink:
 
 def _check_inertia(where: str, inertia: tuple[float, ...]) -> None:
     """Require a positive semi-definite inertia whose principal moments obey the triangle law."""
-    problem = _inertia_problem(inertia)
+    ixx, ixy, ixz, iyy, iyz, izz = inertia
+    problem = inertia_problem([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
     if problem is not None:
         raise URDFError(f"{where}: {problem}")
-
-
-def _inertia_problem(inertia: tuple[float, ...]) -> str | None:
-    """Why the inertia ``(ixx, ixy, ixz, iyy, iyz, izz)`` about the COM is physically
-    inconsistent (not positive semi-definite, or principal moments that violate the triangle
-    inequality), None if it is not.  The rule of :func:`read_urdf` and
-    :class:`~torchcmtm.ModelBuilder`."""
-    ixx, ixy, ixz, iyy, iyz, izz = inertia
-    moments = np.linalg.eigvalsh(np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]]))
-    scale = float(np.abs(moments).max())
-    if moments[0] < -1e-12 * scale:
-        return ("inertia matrix must be positive semi-definite, "
-                f"found principal moments {moments.tolist()}")
-    if moments[2] > moments[0] + moments[1] + 1e-9 * scale:
-        return (f"principal moments of inertia {moments.tolist()} violate the triangle "
-                "inequality (each must be <= the sum of the other two)")
-    return None
 
 
 def _joint(joint: Any, reject_mimic: bool) -> URDFJoint:
