@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -168,6 +170,43 @@ def test_nan_propagates_by_default_and_raises_under_check_finite():
         with pytest.raises(ValueError, match="qd contains NaN or Inf"):
             tc.torque_jacobian(model, q.nan_to_num(), qd * float("inf"), qdd)
     # the flag is restored on exit
+    assert torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any()
+
+
+def test_check_finite_is_per_thread():
+    """A context in one thread does not reach calls of another, and contexts that two
+    threads enter and leave interleaved leave both off (before, one global switch: the
+    other thread's calls raised, and the interleaving left it on)."""
+    import threading
+
+    model = mixed_tree()
+    q, qd, qdd = random_state(model, 2)
+    q = q.clone()
+    q[0] = float("nan")
+    inside, checked, left = threading.Event(), threading.Event(), threading.Event()
+    seen = {}
+
+    def a():
+        with tc.check_finite():
+            inside.set()
+            checked.wait(10)
+        left.set()
+
+    def b():
+        inside.wait(10)
+        seen["b"] = bool(torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any())
+        with tc.check_finite(False):
+            checked.set()
+            left.wait(10)
+        seen["after"] = tc._checks.finite_checks()
+
+    threads = [threading.Thread(target=f) for f in (a, b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    assert seen == {"b": True, "after": False}
+    assert not tc._checks.finite_checks()
     assert torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any()
 
 
@@ -523,6 +562,29 @@ def test_external_wrenches_may_extend_the_state_batch(coords):
         assert tau.shape == (2, 4, model.nv)
         grads.append(torch.autograd.grad((tau * _f64(*tau.shape)).sum(), x))
     assert all(torch.allclose(a, b, rtol=0, atol=1e-11) for a, b in zip(*grads))
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_child_forked_while_a_cache_lock_is_held_does_not_hang():
+    """A fork while another thread holds a cache's lock (it is inserting an entry) gives the
+    child fresh locks, so its first cache miss (a new dtype's structure tables) does not
+    wait forever on a lock no thread of its own will release."""
+    from torchcmtm import model as model_module
+
+    model = mixed_tree()
+    lock = model_module._STRUCTURES._lock
+    with lock:                                    # as a parent thread in the insert block
+        pid = os.fork()
+        if pid == 0:                              # child: exit code 0 if the miss returns
+            signal.alarm(20)
+            try:
+                model_module._STRUCTURES._entries.clear()             # a miss for certain
+                model.to(torch.float32)
+                os._exit(0)
+            except BaseException:
+                os._exit(1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
 
 
 def test_gravity_sequences_are_converted_once_and_match_tensors(monkeypatch):

@@ -6,6 +6,7 @@ import copy
 import warnings
 
 import pytest
+import robots as rb
 import torch
 import torch.autograd.forward_ad as fwAD
 from torch.autograd import gradcheck
@@ -411,7 +412,8 @@ def test_func_grad_over_parameters_and_vmap_over_masses():
 def test_float32_matches_float64():
     layer = InverseDynamics(ModelModule(TREE, learnable=("mass",)))
     layer32 = copy.deepcopy(layer).to(torch.float32)
-    assert all(t.dtype == torch.float32 for t in layer32.state_dict().values())
+    assert all(t.dtype == torch.float32 for t in layer32.state_dict().values()
+               if isinstance(t, torch.Tensor))             # not the structure (extra state)
     assert layer32.robot.model().dtype == torch.float32
     x = state(TREE, (4,), seed=11, requires_grad=True)
     x32 = tuple(t.detach().float().requires_grad_() for t in x)
@@ -433,6 +435,37 @@ def test_state_dict_round_trip():
     assert not torch.allclose(fresh(*x), layer(*x))
     fresh.load_state_dict(sd)
     assert torch.equal(fresh(*x), layer(*x))
+
+
+def test_state_dict_of_another_structure_is_refused():
+    """The structure is the modules' extra state: a checkpoint of another robot whose
+    tensors have the same shapes (here: other parents and joint types) is refused before
+    anything is copied, also through torch.load(weights_only=True); one saved without it
+    (before it was saved) loads unchecked."""
+    import io
+
+    model = rb.torch_model("ur5")
+    other = tc.Model(model.joint_names, model.link_names, (-1, 0, 1, 0, 3, 4),   # same shapes
+                     (tc.JointType.PRISMATIC,) * 6, *[getattr(model, n) for n in (
+                         "axis", "R_off", "p_off", "mass", "com", "inertia")], model.frames,
+                     model.q_lower, model.q_upper, model.v_limit, model.tau_limit,
+                     (False,) * 6, model.name, model.armature)
+    layer, theirs = InverseDynamics(model), InverseDynamics(other)
+    buf = io.BytesIO()
+    torch.save(theirs.state_dict(), buf)
+    buf.seek(0)
+    sd = torch.load(buf, weights_only=True)
+    before = layer.robot.mass.clone()
+    sd["robot.mass"] = sd["robot.mass"] * 2                    # would change the module
+    with pytest.raises(ValueError, match=r"ModelModule.load_state_dict: the checkpoint is of "
+                                         r"another layout: parents: \[-1, 0, 1, 0, 3, 4\]"):
+        layer.load_state_dict(sd)
+    assert torch.equal(layer.robot.mass, before)
+    same = InverseDynamics(model.replace(mass=model.mass * 2)).state_dict()
+    layer.load_state_dict(same)
+    assert torch.equal(layer.robot.mass, model.mass * 2)
+    del same["robot._extra_state"]
+    layer.load_state_dict(same)
 
 
 def test_inputs_and_model_not_mutated():

@@ -409,11 +409,23 @@ def test_to_and_state_dict_round_trip():
                                    atol=4e-5 * float(b.detach().abs().max()))
     traj.to(F64)
     state = traj.state_dict()
-    assert set(state) == {"z", "constraint_matrix", "constraint_values", "a_p", "null_basis"}
+    assert set(state) == {"z", "constraint_matrix", "constraint_values", "a_p", "null_basis",
+                          "_extra_state"}
+    assert state["_extra_state"] == {"n_basis": 12, "dim": 3, "degree": 4, "t0": 0.0,
+                                     "spacing": 0.1}
     fresh = BSplineTrajectory(12, 3, constraints=cons)
     fresh.load_state_dict(state)
     for a, b in zip(fresh(t), traj(t)):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # another layout with tensors of the same shapes: its C is not this module's basis
+    other = BSplineTrajectory(12, 3, constraints=cons, spacing=0.2)
+    z = other.z.detach().clone()
+    with pytest.raises(ValueError, match=r"BSplineTrajectory.load_state_dict: the checkpoint "
+                                         r"is of another layout: spacing: 0.1 \(module: 0.2\)"):
+        other.load_state_dict(state)
+    assert torch.equal(other.z, z)                    # refused before anything was copied
+    del state["_extra_state"]                         # saved before the layout was: unchecked
+    fresh.load_state_dict(state)
 
 
 def test_basis_cache_follows_tensor_identity_and_version():

@@ -11,6 +11,7 @@ import tracemalloc
 import warnings
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from torchcmtm.urdf import URDFError, URDFJoint, URDFLink, read_urdf
@@ -282,6 +283,28 @@ def test_massless_links_single_warning() -> None:
     assert len(record) == 1
     assert tree.links["a"] == URDFLink("a", 0.0, (0, 0, 0), (0, 0, 0), (0,) * 6, False)
     assert tree.links["b"].has_inertial
+
+
+def test_elements_that_are_not_read_are_not_parsed() -> None:
+    """Visuals, collisions, materials, transmissions and Gazebo tags are removed before the
+    URDF object model reads the document: its rules for them (a <texture> or <mesh> needs
+    a filename, a transmission one of two formats) refused files that Pinocchio loads
+    (iCub's and Romeo's <texture/>, PR2's wrist transmission)."""
+    plain = robot(link("a"), link("b"), joint("j", "a", "b"))
+    visual = ('<visual><geometry><mesh/></geometry><material name="m"><texture/>'
+              '<color rgba="0 0 0 1"/></material></visual>'
+              '<collision><geometry><mesh/></geometry></collision>')
+    b = link("b").replace("</link>", visual + "</link>")
+    extra = ('<material name="m2"><texture/></material>'
+             '<transmission name="t" type="WristTransmission"><rightActuator name="r"/>'
+             '<flexJoint name="j" mechanicalReduction="1"/></transmission>'
+             '<gazebo reference="b"><material>Gazebo/Grey</material></gazebo>')
+    decorated = robot(link("a"), b, joint("j", "a", "b"), extra)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert read_urdf(decorated) == read_urdf(plain)
+    pm = pin.buildModelFromXML(decorated)                        # Pinocchio loads it too
+    assert pm.nv == 1
 
 
 def test_parser_notes_on_unread_elements_are_not_printed(capfd) -> None:

@@ -11,7 +11,9 @@ neither read nor filled: the value is built afresh (a constant of the graph, a f
 
 from __future__ import annotations
 
+import os
 import threading
+import weakref
 from collections.abc import Callable, Hashable
 from typing import Any
 
@@ -32,6 +34,7 @@ class SharedCache:
         self.max_size = max_size
         self._entries: dict = {}
         self._lock = threading.Lock()
+        _CACHES.add(self)
 
     def get(self, key: Hashable, build: Callable[[], Any]) -> Any:
         if _traced():
@@ -53,3 +56,17 @@ class SharedCache:
     def items(self) -> list:
         """The entries, oldest first."""
         return list(self._entries.items())
+
+
+_CACHES: weakref.WeakSet[SharedCache] = weakref.WeakSet()      # every live cache
+
+
+def _new_locks() -> None:
+    """In a forked child: fresh locks, as one held by another thread of the parent at the
+    fork would stay held there (a DataLoader worker would hang on its first miss)."""
+    for cache in _CACHES:
+        cache._lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_locks)

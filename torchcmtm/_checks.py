@@ -13,6 +13,7 @@ import operator
 import os
 import reprlib
 import sys
+import threading
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -21,20 +22,29 @@ from torch import Tensor
 
 from ._cache import SharedCache
 
-_CHECK_FINITE = [False]
+_FLAGS = threading.local()        # per-thread switches (torch.compile guards on them)
+
+
+def finite_checks() -> bool:
+    """Whether :func:`check_finite` is on in the calling thread."""
+    return getattr(_FLAGS, "check_finite", False)
 
 
 @contextlib.contextmanager
 def check_finite(enabled: bool = True) -> Iterator[None]:
     """Within this context, non-finite states (q, qd, qdd, tau, ...), gravity and external
     wrenches passed to the public functions raise ValueError, and so does a model whose
-    total mass is not positive in the centroidal functions, which divide by it."""
-    previous = _CHECK_FINITE[0]
-    _CHECK_FINITE[0] = enabled
+    total mass is not positive in the centroidal functions, which divide by it.
+
+    The switch is per thread: calls in other threads are not affected (a process forked
+    inside the context starts with it on, as the forking thread has it), and contexts
+    nest (``check_finite(False)`` turns it off inside an outer one)."""
+    previous = finite_checks()
+    _FLAGS.check_finite = enabled
     try:
         yield
     finally:
-        _CHECK_FINITE[0] = previous
+        _FLAGS.check_finite = previous
 
 
 def as_state(model, q, qd=None, qdd=None, names: tuple[str, str, str] = ("q", "qd", "qdd"),
@@ -188,13 +198,13 @@ def _tensor(name: str, x, model, n: int, configuration: bool = False) -> Tensor:
 
 def check_values(name: str, x: Tensor) -> None:
     """Under :func:`check_finite`, ValueError if ``x`` has NaN or Inf entries."""
-    if _CHECK_FINITE[0] and not bool(torch.isfinite(x).all()):
+    if finite_checks() and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or Inf values (check_finite is enabled)")
 
 
 def check_positive(name: str, x: Tensor) -> None:
     """Under :func:`check_finite`, ValueError if ``x`` has entries that are not positive."""
-    if _CHECK_FINITE[0] and not bool((x > 0).all()):
+    if finite_checks() and not bool((x > 0).all()):
         raise ValueError(f"{name} must be positive, found {x.min().item():g} "
                          "(check_finite is enabled)")
 
@@ -303,3 +313,23 @@ def inertia_problem(inertia) -> str | None:
         return (f"principal moments of inertia {moments.tolist()} violate the triangle "
                 "inequality (each must be <= the sum of the other two)")
     return None
+
+
+EXTRA_STATE = "_extra_state"           # the key suffix of nn.Module's extra state
+
+
+def check_extra_state(owner: str, mine: dict, theirs) -> None:
+    """ValueError unless the checkpoint's extra state ``theirs`` equals ``mine`` (lists
+    and tuples alike), naming the entries that differ."""
+    def plain(x):
+        return [plain(v) for v in x] if isinstance(x, (list, tuple)) else x
+
+    if not isinstance(theirs, dict):
+        raise ValueError(f"{owner}.load_state_dict: the checkpoint's extra state must be a "
+                         f"dict, got {type(theirs).__name__}")
+    differ = [k for k in mine if plain(theirs.get(k)) != plain(mine[k])]
+    if differ:
+        shown = "; ".join(f"{k}: {reprlib.repr(theirs.get(k))} (module: "
+                          f"{reprlib.repr(mine[k])})" for k in differ)
+        raise ValueError(f"{owner}.load_state_dict: the checkpoint is of another layout: "
+                         f"{shown}")

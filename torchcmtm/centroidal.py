@@ -50,7 +50,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import _CHECK_FINITE, as_state, check_positive, constant_tensor
+from ._checks import as_state, check_positive, constant_tensor, finite_checks
 from ._indexing import select
 from .dynamics import link_coms, world_inertias
 from .jacobians import Jacobian, _check_coords, _to_q_coords, coordinate_jet
@@ -131,7 +131,7 @@ class _Parts(NamedTuple):
 def _check_total_mass(model: Model) -> None:
     """Under :func:`~torchcmtm.check_finite`, ValueError unless the total mass is positive
     (the centre of mass divides by it); the sum is formed only then."""
-    if _CHECK_FINITE[0]:
+    if finite_checks():
         check_positive(f"the total mass of {model.name!r}", model.mass.sum(-1))
 
 

@@ -30,9 +30,11 @@ from torch import Tensor, nn
 
 from ._batching import forward_ad_active
 from ._checks import (
+    EXTRA_STATE,
     as_state,
     as_vector,
     caller_stacklevel,
+    check_extra_state,
     check_flag,
     check_model,
     index_list,
@@ -80,7 +82,10 @@ class ModelModule(nn.Module):
     ``q_lower``, ``q_upper``, ``v_limit``, ``tau_limit (nv,)``; the named frames' placements
     ``frame_R (F, 3, 3)``, ``frame_p (F, 3)``.  The parameters named in ``learnable`` (some
     of :data:`PARAMS`) are :class:`~torch.nn.Parameter` s instead.  All are copies: the
-    module never writes into ``model``.  Names, parents and joint types stay Python data.
+    module never writes into ``model``.  Names, parents and joint types stay Python data;
+    ``state_dict`` holds them as its extra state (plain lists, loadable with
+    ``weights_only=True``), and ``load_state_dict`` refuses a checkpoint of another structure
+    (ValueError naming what differs), whose tensors could have the same shapes.
 
     A learnable ``R_off`` is a plain 3x3 matrix: a gradient step moves it off SO(3), and a
     learnable ``inertia`` is not kept positive definite; constrain them in the caller (the
@@ -127,12 +132,28 @@ class ModelModule(nn.Module):
         self.register_buffer("frame_p", torch.stack([f.p for f in fr]).to(**kw) if fr
                              else torch.zeros(0, 3, **kw))
 
+    def get_extra_state(self) -> dict:
+        """The structure, as plain Python data: joint and link names, parents, joint types,
+        continuity and the named frames' links."""
+        names, links, parents, types = self._structure
+        return {"joint_names": list(names), "link_names": list(links),
+                "parents": list(parents), "joint_types": [int(t) for t in types],
+                "continuous": list(self._continuous),
+                "frames": [[n, link] for n, link in self._frames]}
+
+    def set_extra_state(self, state) -> None:
+        """Refuse (ValueError) the structure of a checkpoint that differs from the module's:
+        its tensors would be placed on other joints."""
+        check_extra_state("ModelModule", self.get_extra_state(), state)
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
         """A checkpoint saved before models had rotor inertias has no ``armature``: it loads
-        with zeros, a :class:`~torchcmtm.Model`'s default (``state_dict`` is
-        ``load_state_dict``'s own copy)."""
+        with zeros, a :class:`~torchcmtm.Model`'s default.  The structure is checked before
+        any tensor is copied; a checkpoint saved before it was saved has none to check
+        (``state_dict`` is ``load_state_dict``'s own copy)."""
         state_dict.setdefault(prefix + "armature", torch.zeros_like(self.armature))
+        self.set_extra_state(state_dict.setdefault(prefix + EXTRA_STATE, self.get_extra_state()))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 

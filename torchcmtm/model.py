@@ -1006,7 +1006,9 @@ class ModelBuilder:
     def build(self) -> Model:
         """The :class:`Model` (float64)."""
         if not self._names:
-            raise ValueError("ModelBuilder.build: the tree has no moving joint")
+            raise ValueError("ModelBuilder.build: the tree has no moving joint (a single free "
+                             "body needs a free root: add_root(..., floating=True), or "
+                             "Model.from_urdf(..., floating_base=True))")
         M = torch.stack(self._M)
         mass = M[:, 0, 0].clone()
         safe = torch.where(mass > 0, mass, torch.ones_like(mass))

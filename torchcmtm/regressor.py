@@ -37,13 +37,13 @@ import torch
 from torch import Tensor
 
 from ._checks import (
-    _CHECK_FINITE,
     as_real,
     as_state,
     check_floating,
     check_int,
     check_model,
     check_values,
+    finite_checks,
 )
 from .dynamics import GRAVITY
 from .kinematics import Kinematics, base_acceleration, kinematics, world_axes
@@ -135,7 +135,7 @@ def inertia_from_parameters(pi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     I = torch.stack((s[..., 0], s[..., 1], s[..., 3], s[..., 1], s[..., 2], s[..., 4],
                      s[..., 3], s[..., 4], s[..., 5]), dim=-1).unflatten(-1, (3, 3))
     massive = m != 0
-    if _CHECK_FINITE[0] and bool(((h != 0).any(-1) & ~massive).any()):
+    if finite_checks() and bool(((h != 0).any(-1) & ~massive).any()):
         raise ValueError("pi: a link of mass 0 has a nonzero first moment mc, which no "
                          "(mass, com, inertia) can represent (check_finite is enabled)")
     safe = torch.where(massive, m, torch.ones_like(m))

@@ -42,7 +42,6 @@ from torch import Tensor, nn
 
 from ._batching import under_func_transform
 from ._checks import (
-    _CHECK_FINITE,
     _tensor,
     as_state,
     check_broadcast,
@@ -50,6 +49,7 @@ from ._checks import (
     check_given,
     check_model,
     constant_tensor,
+    finite_checks,
 )
 from ._indexing import select
 from .dynamics import (
@@ -542,7 +542,7 @@ def _check_dt(model: Model, dt):
         if dt.dtype != model.dtype:
             raise TypeError(f"dt has dtype {dt.dtype}, but the model has {model.dtype} (give a "
                             "Python number or a tensor of the model's dtype)")
-        if _CHECK_FINITE[0] and not bool(torch.isfinite(dt) & (dt > 0)):
+        if finite_checks() and not bool(torch.isfinite(dt) & (dt > 0)):
             raise ValueError(f"dt must be positive and finite, got {float(dt)} (check_finite "
                              "is enabled)")
         return dt.to(model.device) if dt.requires_grad else dt

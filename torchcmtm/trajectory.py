@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from ._cache import SharedCache
-from ._checks import as_real, check_int
+from ._checks import EXTRA_STATE, as_real, check_extra_state, check_int
 
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
@@ -257,6 +257,9 @@ class BSplineTrajectory(nn.Module):
         t_end: end of the supported interval, ``t0 + (n_basis - degree) * spacing``.
         z: the free ``nn.Parameter``.  Buffers: ``constraint_matrix`` ``C`` ``(n_c, n_basis)``,
             ``constraint_values`` ``V`` ``(n_c, dim)``, ``a_p``, ``null_basis`` ``Z``.
+            ``state_dict`` also holds the layout (``n_basis``, ``dim``, ``degree``, ``t0``,
+            ``spacing``) as its extra state: ``load_state_dict`` refuses a checkpoint of
+            another layout (ValueError), whose ``C`` would not be this module's basis.
 
     Raises:
         ValueError: inconsistent constraints, or constraints that leave no free parameter.
@@ -505,6 +508,23 @@ class BSplineTrajectory(nn.Module):
         z = torch.linalg.pinv(b0 @ null) @ (q64 - b0 @ a_p)
         self.z.copy_(z.expand_as(self.z))
         return self
+
+    def get_extra_state(self) -> dict:
+        """The layout: ``n_basis``, ``dim``, ``degree``, ``t0``, ``spacing``."""
+        return {"n_basis": self.n_basis, "dim": self.dim, "degree": self.degree,
+                "t0": self.t0, "spacing": self.spacing}
+
+    def set_extra_state(self, state) -> None:
+        """Refuse (ValueError) a checkpoint of another layout."""
+        check_extra_state("BSplineTrajectory", self.get_extra_state(), state)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        """The layout is checked before any tensor is copied; a checkpoint saved before the
+        layout was saved has none to check."""
+        self.set_extra_state(state_dict.setdefault(prefix + EXTRA_STATE, self.get_extra_state()))
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
 
     def extra_repr(self) -> str:
         return (

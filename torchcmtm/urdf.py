@@ -201,17 +201,26 @@ def _check_numbers(root: etree._Element) -> None:
 
 
 # notes of pytorch-kinematics' URDF object model on elements this library does not read
-# (transmissions, Gazebo tags, joint dynamics, materials): not printed
+# (Gazebo tags, joint dynamics, unknown tags): not printed
 _IGNORED_NOTES = ("Unknown tag", "Unknown attribute", "Material has neither")
+# elements this library does not read, removed before the object model sees them: its
+# strict rules for them (a <texture> needs a filename, a <transmission> one of two formats,
+# a <mesh> a filename) would refuse files that Pinocchio loads (iCub, PR2)
+_UNREAD = ("link/visual", "link/collision", "material", "transmission", "gazebo")
 
 
 def _build_robot(root: etree._Element) -> Any:
     """Read the parsed document with pytorch-kinematics' URDF object model.
 
-    Its notes (written to stderr by default) are collected instead: those on elements the
+    The elements this library does not read (:data:`_UNREAD`: visuals, collisions,
+    materials, transmissions, Gazebo tags) are removed from ``root`` first.  The model's
+    notes (written to stderr by default) are collected instead: those on elements the
     library does not read are dropped, the others (e.g. a scalar element given twice)
     become one :class:`UserWarning`.  Not thread-safe (the note hook is module-global).
     """
+    for path in _UNREAD:
+        for element in root.findall(path):
+            element.getparent().remove(element)
     notes: list[str] = []
     hooks = (_xml_core.on_error, _xml_reflection.on_error)
     _xml_core.on_error = _xml_reflection.on_error = notes.append
