@@ -413,7 +413,7 @@ def test_float32_matches_float64():
     layer = InverseDynamics(ModelModule(TREE, learnable=("mass",)))
     layer32 = copy.deepcopy(layer).to(torch.float32)
     assert all(t.dtype == torch.float32 for t in layer32.state_dict().values()
-               if isinstance(t, torch.Tensor))             # not the structure (extra state)
+               if t.is_floating_point())                   # not the int64 structure
     assert layer32.robot.model().dtype == torch.float32
     x = state(TREE, (4,), seed=11, requires_grad=True)
     x32 = tuple(t.detach().float().requires_grad_() for t in x)
@@ -438,10 +438,11 @@ def test_state_dict_round_trip():
 
 
 def test_state_dict_of_another_structure_is_refused():
-    """The structure is the modules' extra state: a checkpoint of another robot whose
+    """The structure is a buffer of the modules: a checkpoint of another robot whose
     tensors have the same shapes (here: other parents and joint types) is refused before
-    anything is copied, also through torch.load(weights_only=True); one saved without it
-    (before it was saved) loads unchecked."""
+    the module's tensors are copied, also through torch.load(weights_only=True); one saved
+    without it (before it was saved) loads unchecked.  The state dict stays all-tensor
+    (functional_call takes it)."""
     import io
 
     model = rb.torch_model("ur5")
@@ -464,8 +465,16 @@ def test_state_dict_of_another_structure_is_refused():
     same = InverseDynamics(model.replace(mass=model.mass * 2)).state_dict()
     layer.load_state_dict(same)
     assert torch.equal(layer.robot.mass, model.mass * 2)
-    del same["robot._extra_state"]
+    del same["robot.structure"]
     layer.load_state_dict(same)
+    x = state(TREE, (2,), seed=13)
+    tree = InverseDynamics(TREE)
+    assert torch.equal(functional_call(tree, tree.state_dict(), x), tree(*x))
+    renamed = InverseDynamics(TREE.replace()).state_dict()
+    renamed["robot.structure"] = renamed["robot.structure"].clone()
+    renamed["robot.structure"][-1] += 1                        # as another digest of names
+    with pytest.raises(ValueError, match="another layout: names: differ"):
+        tree.load_state_dict(renamed)
 
 
 def test_inputs_and_model_not_mutated():

@@ -400,7 +400,7 @@ def test_to_and_state_dict_round_trip():
     out64 = traj(t)
     traj.to(torch.float32)
     assert all(p.dtype == torch.float32 for p in traj.parameters())
-    assert all(b.dtype == torch.float32 for b in traj.buffers())
+    assert all(b.dtype == torch.float32 for b in traj.buffers() if b.is_floating_point())
     out32 = traj(t)  # cached float64 bases must follow the module to float32
     for a, b in zip(out32, out64):
         assert a.dtype == torch.float32
@@ -410,9 +410,8 @@ def test_to_and_state_dict_round_trip():
     traj.to(F64)
     state = traj.state_dict()
     assert set(state) == {"z", "constraint_matrix", "constraint_values", "a_p", "null_basis",
-                          "_extra_state"}
-    assert state["_extra_state"] == {"n_basis": 12, "dim": 3, "degree": 4, "t0": 0.0,
-                                     "spacing": 0.1}
+                          "layout"}
+    assert state["layout"].dtype == torch.int64 and state["layout"][:3].tolist() == [12, 3, 4]
     fresh = BSplineTrajectory(12, 3, constraints=cons)
     fresh.load_state_dict(state)
     for a, b in zip(fresh(t), traj(t)):
@@ -424,7 +423,7 @@ def test_to_and_state_dict_round_trip():
                                          r"is of another layout: spacing: 0.1 \(module: 0.2\)"):
         other.load_state_dict(state)
     assert torch.equal(other.z, z)                    # refused before anything was copied
-    del state["_extra_state"]                         # saved before the layout was: unchecked
+    del state["layout"]                               # saved before the layout was: unchecked
     fresh.load_state_dict(state)
 
 

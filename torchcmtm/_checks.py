@@ -8,10 +8,12 @@ checked and a ValueError names the offending argument.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import numbers
 import operator
 import os
 import reprlib
+import struct
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -315,21 +317,44 @@ def inertia_problem(inertia) -> str | None:
     return None
 
 
-EXTRA_STATE = "_extra_state"           # the key suffix of nn.Module's extra state
+def layout_tensor(parts: dict[str, list[int]]) -> Tensor:
+    """The int64 CPU vector of the concatenated ``parts`` (a module's layout, kept as a
+    buffer: ``.to(dtype)`` leaves integer buffers alone, and state dicts stay all-tensor)."""
+    return torch.tensor([v for values in parts.values() for v in values], dtype=torch.int64)
 
 
-def check_extra_state(owner: str, mine: dict, theirs) -> None:
-    """ValueError unless the checkpoint's extra state ``theirs`` equals ``mine`` (lists
-    and tuples alike), naming the entries that differ."""
-    def plain(x):
-        return [plain(v) for v in x] if isinstance(x, (list, tuple)) else x
+def float_bits(x: float) -> int:
+    """The IEEE float64 bits of ``x`` as a signed int64 (:func:`bits_float` inverts it)."""
+    return struct.unpack("<q", struct.pack("<d", x))[0]
 
-    if not isinstance(theirs, dict):
-        raise ValueError(f"{owner}.load_state_dict: the checkpoint's extra state must be a "
-                         f"dict, got {type(theirs).__name__}")
-    differ = [k for k in mine if plain(theirs.get(k)) != plain(mine[k])]
-    if differ:
-        shown = "; ".join(f"{k}: {reprlib.repr(theirs.get(k))} (module: "
-                          f"{reprlib.repr(mine[k])})" for k in differ)
-        raise ValueError(f"{owner}.load_state_dict: the checkpoint is of another layout: "
-                         f"{shown}")
+
+def bits_float(i: int) -> float:
+    return struct.unpack("<d", struct.pack("<q", i))[0]
+
+
+def name_digest(*names) -> list[int]:
+    """Four int64 of the SHA-256 of ``names`` (their repr): a layout entry for text."""
+    digest = hashlib.sha256(repr(names).encode()).digest()
+    return list(struct.unpack("<4q", digest))
+
+
+def check_layout(owner: str, parts: dict[str, list[int]], saved: Tensor,
+                 show: Callable[[str, list[int]], str] = lambda name, v: str(v)) -> None:
+    """ValueError unless the layout buffer ``saved`` of a checkpoint equals
+    :func:`layout_tensor` of the module's ``parts``, naming the parts that differ (their
+    values as ``show`` writes them)."""
+    mine = layout_tensor(parts)
+    saved = saved.detach().cpu()
+    if saved.shape == mine.shape and torch.equal(saved, mine):
+        return
+    if saved.shape != mine.shape:
+        raise ValueError(f"{owner}.load_state_dict: the checkpoint is of another layout "
+                         f"({saved.numel()} layout entries, the module has {mine.numel()})")
+    differ, k = [], 0
+    for name, values in parts.items():
+        theirs = saved[k:k + len(values)].tolist()
+        k += len(values)
+        if theirs != values:
+            differ.append(f"{name}: {show(name, theirs)} (module: {show(name, values)})")
+    raise ValueError(f"{owner}.load_state_dict: the checkpoint is of another layout: "
+                     + "; ".join(differ))

@@ -30,14 +30,15 @@ from torch import Tensor, nn
 
 from ._batching import forward_ad_active
 from ._checks import (
-    EXTRA_STATE,
     as_state,
     as_vector,
     caller_stacklevel,
-    check_extra_state,
     check_flag,
+    check_layout,
     check_model,
     index_list,
+    layout_tensor,
+    name_digest,
 )
 from ._indexing import select
 from .dynamics import GRAVITY, _inverse_dynamics, check_f_ext, check_loads, inverse_dynamics
@@ -83,9 +84,10 @@ class ModelModule(nn.Module):
     ``frame_R (F, 3, 3)``, ``frame_p (F, 3)``.  The parameters named in ``learnable`` (some
     of :data:`PARAMS`) are :class:`~torch.nn.Parameter` s instead.  All are copies: the
     module never writes into ``model``.  Names, parents and joint types stay Python data;
-    ``state_dict`` holds them as its extra state (plain lists, loadable with
-    ``weights_only=True``), and ``load_state_dict`` refuses a checkpoint of another structure
-    (ValueError naming what differs), whose tensors could have the same shapes.
+    the buffer ``structure`` (int64: the parents, joint types, continuity and a digest of
+    the joint, link and frame names) lets ``load_state_dict`` refuse a checkpoint of another
+    structure, whose tensors could have the same shapes (ValueError naming what differs,
+    raised before this module's tensors are copied).
 
     A learnable ``R_off`` is a plain 3x3 matrix: a gradient step moves it off SO(3), and a
     learnable ``inertia`` is not kept positive definite; constrain them in the caller (the
@@ -111,6 +113,8 @@ class ModelModule(nn.Module):
                            model.joint_types)
         self._continuous, self._name = model.continuous, model.name
         self._frames = tuple((f.name, f.link) for f in model.frames.values())
+        self.register_buffer("structure",
+                             layout_tensor(self._structure_parts()).to(model.device))
         for name in ("axis",) + _LIMITS:
             self.register_buffer(name, getattr(model, name).detach().clone())
         ignored = [n for n in PARAMS if n not in learnable and getattr(model, n).requires_grad]
@@ -132,28 +136,23 @@ class ModelModule(nn.Module):
         self.register_buffer("frame_p", torch.stack([f.p for f in fr]).to(**kw) if fr
                              else torch.zeros(0, 3, **kw))
 
-    def get_extra_state(self) -> dict:
-        """The structure, as plain Python data: joint and link names, parents, joint types,
-        continuity and the named frames' links."""
+    def _structure_parts(self) -> dict[str, list[int]]:
+        """The entries of the ``structure`` buffer (:func:`~torchcmtm._checks.layout_tensor`)."""
         names, links, parents, types = self._structure
-        return {"joint_names": list(names), "link_names": list(links),
-                "parents": list(parents), "joint_types": [int(t) for t in types],
-                "continuous": list(self._continuous),
-                "frames": [[n, link] for n, link in self._frames]}
-
-    def set_extra_state(self, state) -> None:
-        """Refuse (ValueError) the structure of a checkpoint that differs from the module's:
-        its tensors would be placed on other joints."""
-        check_extra_state("ModelModule", self.get_extra_state(), state)
+        return {"parents": list(parents), "joint types": [int(t) for t in types],
+                "continuity": [int(c) for c in self._continuous],
+                "names": name_digest(names, links, self._frames)}
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
         """A checkpoint saved before models had rotor inertias has no ``armature``: it loads
-        with zeros, a :class:`~torchcmtm.Model`'s default.  The structure is checked before
-        any tensor is copied; a checkpoint saved before it was saved has none to check
-        (``state_dict`` is ``load_state_dict``'s own copy)."""
+        with zeros, a :class:`~torchcmtm.Model`'s default.  Its ``structure`` is checked
+        before any tensor is copied; one saved before the structure was has none, and loads
+        unchecked (``state_dict`` is ``load_state_dict``'s own copy)."""
         state_dict.setdefault(prefix + "armature", torch.zeros_like(self.armature))
-        self.set_extra_state(state_dict.setdefault(prefix + EXTRA_STATE, self.get_extra_state()))
+        check_layout("ModelModule", self._structure_parts(),
+                     state_dict.setdefault(prefix + "structure", self.structure),
+                     lambda name, v: "differ" if name == "names" else str(v))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 

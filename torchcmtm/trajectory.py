@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from ._cache import SharedCache
-from ._checks import EXTRA_STATE, as_real, check_extra_state, check_int
+from ._checks import as_real, bits_float, check_int, check_layout, float_bits, layout_tensor
 
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
@@ -257,9 +257,10 @@ class BSplineTrajectory(nn.Module):
         t_end: end of the supported interval, ``t0 + (n_basis - degree) * spacing``.
         z: the free ``nn.Parameter``.  Buffers: ``constraint_matrix`` ``C`` ``(n_c, n_basis)``,
             ``constraint_values`` ``V`` ``(n_c, dim)``, ``a_p``, ``null_basis`` ``Z``.
-            ``state_dict`` also holds the layout (``n_basis``, ``dim``, ``degree``, ``t0``,
-            ``spacing``) as its extra state: ``load_state_dict`` refuses a checkpoint of
-            another layout (ValueError), whose ``C`` would not be this module's basis.
+            ``layout`` (int64: ``n_basis``, ``dim``, ``degree`` and the bits of ``t0`` and
+            ``spacing``) lets ``load_state_dict`` refuse a checkpoint of another layout,
+            whose ``C`` would not be this module's basis (ValueError naming what differs,
+            raised before this module's tensors are copied).
 
     Raises:
         ValueError: inconsistent constraints, or constraints that leave no free parameter.
@@ -305,6 +306,7 @@ class BSplineTrajectory(nn.Module):
         self.register_buffer("constraint_values", vals.to(**factory))
         self.register_buffer("a_p", a_p.to(**factory))
         self.register_buffer("null_basis", null.to(**factory))
+        self.register_buffer("layout", layout_tensor(self._layout_parts()).to(device))
         self.z = nn.Parameter(z.to(**factory))
         # (t, t._version, dtype, device, (B0, B1, B2)) of the last sample times without grad
         self._cache: tuple[Tensor, int, torch.dtype, torch.device, _Mats] | None = None
@@ -509,20 +511,19 @@ class BSplineTrajectory(nn.Module):
         self.z.copy_(z.expand_as(self.z))
         return self
 
-    def get_extra_state(self) -> dict:
-        """The layout: ``n_basis``, ``dim``, ``degree``, ``t0``, ``spacing``."""
-        return {"n_basis": self.n_basis, "dim": self.dim, "degree": self.degree,
-                "t0": self.t0, "spacing": self.spacing}
-
-    def set_extra_state(self, state) -> None:
-        """Refuse (ValueError) a checkpoint of another layout."""
-        check_extra_state("BSplineTrajectory", self.get_extra_state(), state)
+    def _layout_parts(self) -> dict[str, list[int]]:
+        """The entries of the ``layout`` buffer (:func:`~torchcmtm._checks.layout_tensor`)."""
+        return {"n_basis": [self.n_basis], "dim": [self.dim], "degree": [self.degree],
+                "t0": [float_bits(self.t0)], "spacing": [float_bits(self.spacing)]}
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
-        """The layout is checked before any tensor is copied; a checkpoint saved before the
-        layout was saved has none to check."""
-        self.set_extra_state(state_dict.setdefault(prefix + EXTRA_STATE, self.get_extra_state()))
+        """The checkpoint's ``layout`` is checked before any tensor is copied; one saved
+        before the layout was has none, and loads unchecked."""
+        check_layout("BSplineTrajectory", self._layout_parts(),
+                     state_dict.setdefault(prefix + "layout", self.layout),
+                     lambda name, v: repr(bits_float(v[0])) if name in ("t0", "spacing")
+                     else str(v[0]))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 
