@@ -205,6 +205,7 @@ def test_check_finite_is_per_thread():
         t.start()
     for t in threads:
         t.join(20)
+    assert not any(t.is_alive() for t in threads)
     assert seen == {"b": True, "after": False}
     assert not tc._checks.finite_checks()
     assert torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any()

@@ -200,9 +200,9 @@ def _check_numbers(root: etree._Element) -> None:
                                             f"{text!r}")
 
 
-# notes of pytorch-kinematics' URDF object model on elements this library does not read
-# (Gazebo tags, joint dynamics, unknown tags): not printed
-_IGNORED_NOTES = ("Unknown tag", "Unknown attribute", "Material has neither")
+# notes of pytorch-kinematics' URDF object model on what this library does not read (joint
+# dynamics, unknown tags and attributes): not printed
+_IGNORED_NOTES = ("Unknown tag", "Unknown attribute")
 # elements this library does not read, removed before the object model sees them: its
 # strict rules for them (a <texture> needs a filename, a <transmission> one of two formats,
 # a <mesh> a filename) would refuse files that Pinocchio loads (iCub, PR2)
