@@ -400,7 +400,7 @@ def test_to_and_state_dict_round_trip():
     out64 = traj(t)
     traj.to(torch.float32)
     assert all(p.dtype == torch.float32 for p in traj.parameters())
-    assert all(b.dtype == torch.float32 for b in traj.buffers() if b.is_floating_point())
+    assert all(b.dtype == torch.float32 for b in traj.buffers())
     out32 = traj(t)  # cached float64 bases must follow the module to float32
     for a, b in zip(out32, out64):
         assert a.dtype == torch.float32

@@ -318,8 +318,8 @@ def inertia_problem(inertia) -> str | None:
 
 
 def layout_tensor(parts: dict[str, list[int]]) -> Tensor:
-    """The int64 CPU vector of the concatenated ``parts`` (a module's layout, kept as a
-    buffer: ``.to(dtype)`` leaves integer buffers alone, and state dicts stay all-tensor)."""
+    """The int64 CPU vector of the concatenated ``parts`` (a module's layout, saved in its
+    state dict as a tensor, so that state dicts stay all-tensor)."""
     return torch.tensor([v for values in parts.values() for v in values], dtype=torch.int64)
 
 
@@ -338,11 +338,16 @@ def name_digest(*names) -> list[int]:
     return list(struct.unpack("<4q", digest))
 
 
-def check_layout(owner: str, parts: dict[str, list[int]], saved: Tensor,
+def check_layout(owner: str, parts: dict[str, list[int]], state_dict: dict, key: str,
                  show: Callable[[str, list[int]], str] = lambda name, v: str(v)) -> None:
-    """ValueError unless the layout buffer ``saved`` of a checkpoint equals
+    """Take the layout entry ``key`` out of a checkpoint's ``state_dict`` (a module's own
+    copy in ``_load_from_state_dict``) and raise ValueError unless it equals
     :func:`layout_tensor` of the module's ``parts``, naming the parts that differ (their
-    values as ``show`` writes them)."""
+    values as ``show`` writes them).  A checkpoint without the entry (saved before layouts
+    were) is not checked."""
+    saved = state_dict.pop(key, None)
+    if saved is None:
+        return
     mine = layout_tensor(parts)
     saved = saved.detach().cpu()
     if saved.shape == mine.shape and torch.equal(saved, mine):

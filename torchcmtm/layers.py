@@ -84,10 +84,10 @@ class ModelModule(nn.Module):
     ``frame_R (F, 3, 3)``, ``frame_p (F, 3)``.  The parameters named in ``learnable`` (some
     of :data:`PARAMS`) are :class:`~torch.nn.Parameter` s instead.  All are copies: the
     module never writes into ``model``.  Names, parents and joint types stay Python data;
-    the buffer ``structure`` (int64: the parents, joint types, continuity and a digest of
-    the joint, link and frame names) lets ``load_state_dict`` refuse a checkpoint of another
-    structure, whose tensors could have the same shapes (ValueError naming what differs,
-    raised before this module's tensors are copied).
+    ``state_dict`` adds ``structure`` (int64: the parents, joint types, continuity and a
+    digest of the joint, link and frame names), so that ``load_state_dict`` refuses a
+    checkpoint of another structure, whose tensors could have the same shapes (ValueError
+    naming what differs, raised before this module's tensors are copied).
 
     A learnable ``R_off`` is a plain 3x3 matrix: a gradient step moves it off SO(3), and a
     learnable ``inertia`` is not kept positive definite; constrain them in the caller (the
@@ -113,8 +113,6 @@ class ModelModule(nn.Module):
                            model.joint_types)
         self._continuous, self._name = model.continuous, model.name
         self._frames = tuple((f.name, f.link) for f in model.frames.values())
-        self.register_buffer("structure",
-                             layout_tensor(self._structure_parts()).to(model.device))
         for name in ("axis",) + _LIMITS:
             self.register_buffer(name, getattr(model, name).detach().clone())
         ignored = [n for n in PARAMS if n not in learnable and getattr(model, n).requires_grad]
@@ -137,21 +135,25 @@ class ModelModule(nn.Module):
                              else torch.zeros(0, 3, **kw))
 
     def _structure_parts(self) -> dict[str, list[int]]:
-        """The entries of the ``structure`` buffer (:func:`~torchcmtm._checks.layout_tensor`)."""
+        """The entries of the state dict's ``structure`` (a
+        :func:`~torchcmtm._checks.layout_tensor`)."""
         names, links, parents, types = self._structure
         return {"parents": list(parents), "joint types": [int(t) for t in types],
                 "continuity": [int(c) for c in self._continuous],
                 "names": name_digest(names, links, self._frames)}
 
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        destination[prefix + "structure"] = layout_tensor(self._structure_parts())
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
         """A checkpoint saved before models had rotor inertias has no ``armature``: it loads
-        with zeros, a :class:`~torchcmtm.Model`'s default.  Its ``structure`` is checked
-        before any tensor is copied; one saved before the structure was has none, and loads
-        unchecked (``state_dict`` is ``load_state_dict``'s own copy)."""
+        with zeros, a :class:`~torchcmtm.Model`'s default.  Its ``structure`` is checked (and
+        taken out) before any tensor is copied; one saved before the structure was has none,
+        and loads unchecked (``state_dict`` is ``load_state_dict``'s own copy)."""
         state_dict.setdefault(prefix + "armature", torch.zeros_like(self.armature))
-        check_layout("ModelModule", self._structure_parts(),
-                     state_dict.setdefault(prefix + "structure", self.structure),
+        check_layout("ModelModule", self._structure_parts(), state_dict, prefix + "structure",
                      lambda name, v: "differ" if name == "names" else str(v))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)

@@ -257,10 +257,11 @@ class BSplineTrajectory(nn.Module):
         t_end: end of the supported interval, ``t0 + (n_basis - degree) * spacing``.
         z: the free ``nn.Parameter``.  Buffers: ``constraint_matrix`` ``C`` ``(n_c, n_basis)``,
             ``constraint_values`` ``V`` ``(n_c, dim)``, ``a_p``, ``null_basis`` ``Z``.
-            ``layout`` (int64: ``n_basis``, ``dim``, ``degree`` and the bits of ``t0`` and
-            ``spacing``) lets ``load_state_dict`` refuse a checkpoint of another layout,
-            whose ``C`` would not be this module's basis (ValueError naming what differs,
-            raised before this module's tensors are copied).
+            ``state_dict`` adds ``layout`` (int64: ``n_basis``, ``dim``, ``degree`` and the
+            bits of ``t0`` and ``spacing``), so that ``load_state_dict`` refuses a
+            checkpoint of another layout, whose ``C`` would not be this module's basis
+            (ValueError naming what differs, raised before this module's tensors are
+            copied).
 
     Raises:
         ValueError: inconsistent constraints, or constraints that leave no free parameter.
@@ -306,7 +307,6 @@ class BSplineTrajectory(nn.Module):
         self.register_buffer("constraint_values", vals.to(**factory))
         self.register_buffer("a_p", a_p.to(**factory))
         self.register_buffer("null_basis", null.to(**factory))
-        self.register_buffer("layout", layout_tensor(self._layout_parts()).to(device))
         self.z = nn.Parameter(z.to(**factory))
         # (t, t._version, dtype, device, (B0, B1, B2)) of the last sample times without grad
         self._cache: tuple[Tensor, int, torch.dtype, torch.device, _Mats] | None = None
@@ -512,16 +512,21 @@ class BSplineTrajectory(nn.Module):
         return self
 
     def _layout_parts(self) -> dict[str, list[int]]:
-        """The entries of the ``layout`` buffer (:func:`~torchcmtm._checks.layout_tensor`)."""
+        """The entries of the state dict's ``layout`` (a
+        :func:`~torchcmtm._checks.layout_tensor`)."""
         return {"n_basis": [self.n_basis], "dim": [self.dim], "degree": [self.degree],
                 "t0": [float_bits(self.t0)], "spacing": [float_bits(self.spacing)]}
 
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        destination[prefix + "layout"] = layout_tensor(self._layout_parts())
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
-        """The checkpoint's ``layout`` is checked before any tensor is copied; one saved
-        before the layout was has none, and loads unchecked."""
-        check_layout("BSplineTrajectory", self._layout_parts(),
-                     state_dict.setdefault(prefix + "layout", self.layout),
+        """The checkpoint's ``layout`` is checked (and taken out) before any tensor is
+        copied; one saved before the layout was has none, and loads unchecked
+        (``state_dict`` is ``load_state_dict``'s own copy)."""
+        check_layout("BSplineTrajectory", self._layout_parts(), state_dict, prefix + "layout",
                      lambda name, v: repr(bits_float(v[0])) if name in ("t0", "spacing")
                      else str(v[0]))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
