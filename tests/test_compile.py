@@ -15,6 +15,8 @@ import torch
 from robots import random_state, rel_err, tree
 
 import torchcmtm as tc
+from torchcmtm.jacobians import _force_block_map
+from torchcmtm.spatial import _constant
 
 pytestmark = pytest.mark.slow
 
@@ -44,14 +46,51 @@ def problem(request):
     return model, (q, qd, qdd, w)
 
 
+def _tensors(obj) -> list[torch.Tensor]:
+    """The tensors of ``obj``: a tensor, or lists, tuples and dicts of them, nested."""
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    if isinstance(obj, dict):
+        obj = list(obj.values())
+    if isinstance(obj, (list, tuple)):
+        return [t for o in obj for t in _tensors(o)]
+    return []
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_compiles_to_one_graph_equal_to_eager(problem, name):
+    """One graph, equal to eager, whose tensor inputs are the arguments and the model's
+    tensors only: the library's constant tables (skew, cross-product and inertia maps,
+    series coefficients, the force-block map) are constants of the graph, built on the
+    inputs' device, not module tensors that the graph would convert, or on a GPU copy from
+    the host, in every call."""
     model, x = problem
+    own = _tensors(list(x)) + _tensors(vars(model))
+    foreign = []
+    aot_eager = torch._dynamo.lookup_backend("aot_eager")
+
+    def backend(gm, example_inputs):
+        foreign.extend(tuple(t.shape) for t in example_inputs
+                       if isinstance(t, torch.Tensor) and not any(t is o for o in own))
+        return aot_eager(gm, example_inputs)
+
     torch._dynamo.reset()
-    fn = torch.compile(lambda *a: CASES[name](model, *a), backend="aot_eager", fullgraph=True)
+    fn = torch.compile(lambda *a: CASES[name](model, *a), backend=backend, fullgraph=True)
     for got, want in zip(fn(*x), CASES[name](model, *x), strict=True):
         assert got.shape == want.shape
         assert rel_err(got, want) < 1e-13
+    assert foreign == []
+
+
+def test_a_constant_table_costs_a_few_guards_not_one_per_entry():
+    """A compiled call runs every guard of its graph first: the (28, 54) force-block map
+    (1512 entries) built while tracing must not be guarded entry by entry, as a
+    module-level list would be (about 1550 guards here, against 29)."""
+    x = torch.randn(2, 28, dtype=torch.float64)
+    torch._dynamo.reset()
+    explained = torch._dynamo.explain(lambda x: x @ _constant(_force_block_map, x))(x)
+    assert explained.graph_count == 1
+    assert len(explained.out_guards) < 100
 
 
 def test_compiled_torque_jacobian_off_symmetric_inertias(problem):

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import math
 import os
+import pkgutil
 import signal
 
 import numpy as np
@@ -275,15 +278,56 @@ def test_bad_inputs_raise_clear_errors():
         tc.frame_motion(model, tc.forward_kinematics(model, q), ["nope"])
     with pytest.raises(IndexError, match="out of range"):
         tc.joint_wrench_jacobian(model, q, qd, qdd, links=[model.n_links])
-    # a tensor given in an option's place (gravity passed positionally as coords) is named
-    # in a few characters, not printed whole
+    # a tensor given as an option (a gravity vector as coords or reference) is named in a
+    # few characters, not printed whole
     big = torch.zeros(100, 3, dtype=torch_f64)
-    for call in (lambda: tc.torque_jacobian(model, q, qd, qdd, big),
+    for call in (lambda: tc.torque_jacobian(model, q, qd, qdd, coords=big),
                  lambda: tc.frame_jacobian(model, next(iter(model.frames)), q, big),
                  lambda: tc.layers.InverseDynamics(model, coords=big)):
         with pytest.raises(ValueError, match=r"must be one of \(.*\), got tensor") as err:
             call()
         assert len(str(err.value)) < 120
+
+
+OPTIONS = {"gravity", "f_ext", "coords", "rows", "links", "chunk_size", "tol", "generator",
+           "n_samples", "return_wrenches", "analytical_grad"}
+
+
+def _public_functions() -> dict:
+    """The functions of ``tc.__all__`` and of the public modules' ``__all__``, by name, but
+    the input checkers (``check_loads(model, gravity, f_ext, batch)`` checks its data)."""
+    found = {}
+    for module in [tc] + [importlib.import_module(f"torchcmtm.{m.name}")
+                          for m in pkgutil.iter_modules(tc.__path__) if m.name[0] != "_"]:
+        for name in getattr(module, "__all__", ()):
+            f = getattr(module, name)
+            if inspect.isfunction(f) and not name.startswith("check_"):
+                found[f"{f.__module__}.{name}"] = f
+    return found
+
+
+@pytest.mark.parametrize("name", sorted(_public_functions()))
+def test_options_after_the_state_are_keyword_only(name):
+    """Loads and options (gravity, f_ext, coords, rows, ...) are keyword-only in every
+    public function, as in the layers' constructors, so that a gravity vector or an f_ext
+    given in another function's positional order is refused instead of read as another
+    option.  frame_jacobian's ``reference`` stays positional, as in Pinocchio's
+    getFrameJacobian."""
+    params = inspect.signature(_public_functions()[name]).parameters.values()
+    positional = [p.name for p in params if p.name in OPTIONS
+                  and p.kind is not inspect.Parameter.KEYWORD_ONLY]
+    assert positional == []
+
+
+def test_a_positional_gravity_is_refused():
+    model = torch_model("ur5")
+    q, qd, qdd = random_state(model, seed=8)
+    moon = (0.0, 0.0, -1.62)
+    for call in (lambda: tc.inverse_dynamics(model, q, qd, qdd, moon),
+                 lambda: tc.torque_jacobian(model, q, qd, qdd, moon),
+                 lambda: tc.forward_dynamics(model, q, qd, qdd, moon)):
+        with pytest.raises(TypeError, match="positional argument"):
+            call()
 
 
 def _f64(*shape):
@@ -547,13 +591,13 @@ def test_external_wrenches_may_extend_the_state_batch(coords):
     f_ext = _f64(2, 4, model.n_links, 6)
     big = [x.expand(2, 4, -1) for x in (q, qd, qdd)]
     for fn in (tc.torque_jacobian, tc.joint_wrench_jacobian):
-        got, ref = fn(model, q, qd, qdd, coords, f_ext=f_ext), fn(model, *big, coords,
-                                                                   f_ext=f_ext)
+        got = fn(model, q, qd, qdd, coords=coords, f_ext=f_ext)
+        ref = fn(model, *big, coords=coords, f_ext=f_ext)
         assert got.dq.shape[:2] == (2, 4)
         assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref))
     w = _f64(model.nv)
-    got = tc.torque_vjp(model, q, qd, qdd, w, coords, f_ext=f_ext)
-    ref = tc.torque_vjp(model, *big, w, coords, f_ext=f_ext)
+    got = tc.torque_vjp(model, q, qd, qdd, w, coords=coords, f_ext=f_ext)
+    ref = tc.torque_vjp(model, *big, w, coords=coords, f_ext=f_ext)
     assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref))
     grads = []
     for analytical in (True, False):

@@ -644,7 +644,8 @@ def test_classical_acceleration_jacobian_equals_jacfwd(name, gravity):
 
     for coords, ref in (("tangent", tangent_reference(model, fn, q, qd, qdd)),
                         ("q", q_reference(model, fn, q, qdot, qddot))):
-        jac = classical_acceleration_jacobian(model, names, q, qd, qdd, coords, gravity)
+        jac = classical_acceleration_jacobian(model, names, q, qd, qdd, coords=coords,
+                                              gravity=gravity)
         for got, want in zip(jac, ref):
             assert got.shape == (len(names), 6, model.nv)
             close(got, want, 1e-12)

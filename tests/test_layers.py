@@ -144,7 +144,7 @@ def test_gradcheck_wrenches_parameters_fext_gravity():
 
     def fn(q, qd, qdd, gravity, f_ext, *p):
         model = TREE.replace(**dict(zip(TREE.parameters(), p)))
-        return inverse_dynamics_ad(model, q, qd, qdd, gravity, f_ext, coords="q",
+        return inverse_dynamics_ad(model, q, qd, qdd, gravity=gravity, f_ext=f_ext, coords="q",
                                    return_wrenches=True)
 
     assert gradcheck(fn, (q, qd, qdd, gravity, f_ext, *params), fast_mode=True)
@@ -339,9 +339,11 @@ def test_caches_first_filled_inside_transforms_keep_plain_tensors(monkeypatch):
     assert rel(g, g_ref) < 1e-5 and rel(J, J_ref) < 1e-5
     # a forward-over-reverse transform first meeting a gravity value, then reverse mode
     moon, model = (0.0, 0.0, -1.62), robot.model()
-    hessian(lambda x: tc.inverse_dynamics(model, x, qd[0], qdd[0], moon).tau.sum())(q[0])
+    hessian(lambda x: tc.inverse_dynamics(model, x, qd[0], qdd[0], gravity=moon).tau.sum()
+            )(q[0])
     g, g_ref = (vmap(grad(lambda x, a, b, ad=ad: tc.inverse_dynamics_ad(
-        model, x, a, b, moon, analytical_grad=ad).sum()))(q, qd, qdd) for ad in (True, False))
+        model, x, a, b, gravity=moon, analytical_grad=ad).sum()))(q, qd, qdd)
+        for ad in (True, False))
     assert rel(g, g_ref) < 1e-5
     # the constants first needed inside the transforms were stored (and are plain)
     assert any(key[2] == torch.float32 for key, _ in tc.spatial._CONSTANTS.items())

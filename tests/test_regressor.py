@@ -145,8 +145,8 @@ def test_regressors_times_parameters_are_inverse_dynamics(name, gravity):
     q, qd, qdd = rb.random_state(model, 3, batch=(2,))
     pi = inertial_parameters(model)
     dyn = inverse_dynamics(model, q, qd, qdd, gravity=gravity)
-    close(joint_torque_regressor(model, q, qd, qdd, gravity) @ pi, dyn.tau, 1e-13)
-    close(joint_wrench_regressor(model, q, qd, qdd, gravity) @ pi, dyn.f_joint, 1e-13)
+    close(joint_torque_regressor(model, q, qd, qdd, gravity=gravity) @ pi, dyn.tau, 1e-13)
+    close(joint_wrench_regressor(model, q, qd, qdd, gravity=gravity) @ pi, dyn.f_joint, 1e-13)
 
 
 @pytest.mark.parametrize("name", ["floating_branched", "branched_mixed"])

@@ -244,11 +244,12 @@ def test_derivatives_share_the_batch_of_gravity_and_f_ext(coords):
     g = torch.Generator().manual_seed(25)
     grav = torch.randn(4, 1, 3, generator=g, dtype=F64)
     f = wrenches(model, 26, batch=(3,))
-    d = forward_dynamics_derivatives(model, q, qd, tau, grav, f, coords)
+    d = forward_dynamics_derivatives(model, q, qd, tau, gravity=grav, f_ext=f, coords=coords)
     for field in d:
         assert field.shape[:2] == (4, 3)
     for i, j in ((0, 0), (3, 2)):
-        one = forward_dynamics_derivatives(model, q, qd, tau, grav[i, 0], f[j], coords)
+        one = forward_dynamics_derivatives(model, q, qd, tau, gravity=grav[i, 0], f_ext=f[j],
+                                           coords=coords)
         for a, b in zip(d, one):
             close(a[i, j], b, 1e-14)
 
@@ -357,7 +358,8 @@ def test_layer_gradients_equal_plain_autograd(coords):
     w = torch.randn(2, model.nv, generator=torch.Generator().manual_seed(0), dtype=F64)
     xs = (q, qd, tau, f, grav, *params.values())
     got, want = (torch.autograd.grad((w * forward_dynamics_ad(
-        model, q, qd, tau, grav, f, coords, analytical)).sum(), xs)
+        model, q, qd, tau, gravity=grav, f_ext=f, coords=coords,
+        analytical_grad=analytical)).sum(), xs)
         for analytical in (True, False))
     names = ("q", "qd", "tau", "f_ext", "gravity", *params)
     for name, a, b in zip(names, got, want):

@@ -201,7 +201,7 @@ def center_of_mass(model: Model, q: Tensor) -> Tensor:
     return (m[..., None] * link_coms(model, q)).sum(-2) / m.sum(-1)[..., None]
 
 
-def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:
+def com_jacobian(model: Model, q: Tensor, *, coords: str = "tangent") -> Tensor:
     """Jacobian of the world centre of mass (*B, 3, nv): ``A_G[:3] / m``
     (``jacobianCenterOfMass``).
 
@@ -220,7 +220,7 @@ def com_jacobian(model: Model, q: Tensor, coords: str = "tangent") -> Tensor:
 
 
 def centroidal_derivatives(model: Model, q: Tensor, qd: Tensor | None = None,
-                           qdd: Tensor | None = None, coords: str = "tangent"
+                           qdd: Tensor | None = None, *, coords: str = "tangent"
                            ) -> CentroidalDerivatives:
     """Analytical Jacobians of ``h_G(q, psi)`` and ``hdot_G(q, psi, psidot)``, world axes.
 

@@ -92,7 +92,7 @@ def check_loads(model: Model, gravity, f_ext, batch: torch.Size
     return base_acc, f_ext, batch
 
 
-def link_forces(model: Model, v: Tensor, vd: Tensor, f_ext: Tensor | None = None) -> Tensor:
+def link_forces(model: Model, v: Tensor, vd: Tensor, *, f_ext: Tensor | None = None) -> Tensor:
     """Rigid-body equation (13): ``f = M vd - [v .]^T M v`` (minus external wrenches).
 
     v, vd (*, L, 6) local twists and accelerations; f_ext (*, L, 6) local wrenches applied
@@ -119,7 +119,7 @@ def joint_forces(model: Model, kin: Kinematics, f_link: Tensor) -> Tensor:
 
 
 def inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None = None,
-                     qdd: Tensor | None = None, gravity=GRAVITY,
+                     qdd: Tensor | None = None, *, gravity=GRAVITY,
                      f_ext: Tensor | None = None) -> Dynamics:
     """Joint torques, joint wrenches and link forces of a state (eqs. 13, 38, 39).
 
@@ -145,7 +145,7 @@ def _inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | 
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     base_acc, f_ext, _ = check_loads(model, gravity, f_ext, batch)
     kin = kinematics(model, q, qd, qdd, base_acc, centred)
-    f_link = link_forces(model, kin.v, kin.vd, f_ext)
+    f_link = link_forces(model, kin.v, kin.vd, f_ext=f_ext)
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full + model.armature * qdd       # eq. 39, rotors
     return Dynamics(tau, f_joint, f_link, kin)
@@ -171,7 +171,7 @@ def kinetic_energy(model: Model, q: Tensor, qd: Tensor) -> Tensor:
                   + (model.armature * qd * qd).sum(-1))
 
 
-def potential_energy(model: Model, q: Tensor, gravity=GRAVITY) -> Tensor:
+def potential_energy(model: Model, q: Tensor, *, gravity=GRAVITY) -> Tensor:
     """Gravitational potential energy ``U = -sum_k m_k g . c_k`` (*B,), zero at the world
     origin.
 

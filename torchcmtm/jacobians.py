@@ -76,12 +76,12 @@ from .kinematics import (
 )
 from .model import JointType, Model
 from .spatial import (
-    _INERTIA,
-    _SKEW,
     A_inv_vec,
     A_invT_vec,
     A_vec,
     _constant,
+    _inertia_table,
+    _levi_civita,
     apply_A_inv,
     apply_A_T,
     cross,
@@ -165,25 +165,29 @@ def _flat_columns(X: Tensor) -> Tensor:
     return X.movedim(-3, -1).flatten(-2)
 
 
-def _force_block_map() -> Tensor:
+def _force_block_map() -> list[list[float]]:
     """(28, 54) linear map from the packed link quantities of :func:`_link_quantities` to
-    ``H = [G_r, 2 M]`` (6 x 9), see there."""
-    H = torch.zeros(28, 6, 9, dtype=torch.float64)
-    H[:13, :, 3:] = 2 * _INERTIA.reshape(13, 6, 6)                 # 2 M from (m, h, Ibar)
-    skew_of = _SKEW.reshape(3, 3, 3)
-    H[13:16, :3, :3] = -2 * skew_of                                 # -2 [mu_lin x]
-    H[16:19, 3:, :3] = -skew_of                                     # -[mu_ang x]
+    ``H = [G_r, 2 M]`` (6 x 9, row-major), see there."""
+    I, E = _inertia_table(), _levi_civita()
+    H = [[0.0] * 54 for _ in range(28)]
+    for r in range(13):                                             # 2 M from (m, h, Ibar)
+        for a in range(6):
+            for b in range(6):
+                H[r][9 * a + 3 + b] = 2 * I[r][6 * a + b]
+    for k in range(3):
+        for a in range(3):
+            for b in range(3):
+                H[13 + k][9 * a + b] = -2 * E[k][a][b]              # -2 [mu_lin x]
+                H[16 + k][9 * (3 + a) + b] = -E[k][a][b]            # -[mu_ang x]
     for i in range(3):
         for j in range(3):
-            k = 19 + 3 * i + j                                      # T_ij
-            H[k, 3 + i, j] -= 1.0
-            H[k, 3 + j, i] -= 1.0
+            T_ij = H[19 + 3 * i + j]                                # -T - T^T + 2 tr(T) E
+            T_ij[9 * (3 + i) + j] -= 1.0
+            T_ij[9 * (3 + j) + i] -= 1.0
             if i == j:
-                H[k, 3:, :3] += 2 * torch.eye(3, dtype=torch.float64)
-    return H.reshape(28, 54)
-
-
-_BLOCK_MAPS = {"_FORCE_BLOCKS": _force_block_map()}
+                for a in range(3):
+                    T_ij[9 * (3 + a) + a] += 2.0
+    return H
 
 
 def _link_quantities(model: Model, R: Tensor, p: Tensor, nu: Tensor,
@@ -220,7 +224,7 @@ def _force_blocks(x: Tensor) -> Tensor:
     it is faster than the entries written out; :func:`_force_products` avoids forming ``H``
     altogether there)."""
     x = x[..., :28]
-    H = x.reshape(-1, 28) @ _constant("_FORCE_BLOCKS", x, _BLOCK_MAPS)
+    H = x.reshape(-1, 28) @ _constant(_force_block_map, x)
     return H.view(x.shape[:-1] + (6, 9))
 
 
@@ -681,7 +685,7 @@ def _velocities(qdot: Tensor, qddot: Tensor, groups: list[_JetGroup]) -> tuple[T
 
 
 def link_motion_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
-                         qdd: Tensor | None = None, coords: str = "tangent", links=None,
+                         qdd: Tensor | None = None, *, coords: str = "tangent", links=None,
                          gravity=None) -> Jacobian:
     """Jacobian ``J_j`` of every link's ``dx_j = [d alpha_j; dv_j; dvd_j]`` (eqs. 51-59).
 
@@ -718,7 +722,7 @@ def _link_motion(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None,
 
 
 def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
-                          qd: Tensor | None = None, qdd: Tensor | None = None,
+                          qd: Tensor | None = None, qdd: Tensor | None = None, *,
                           coords: str = "tangent", gravity=None) -> Jacobian:
     """Jacobian of named frames' ``dx_f = [d alpha_f; dv_f; dvd_f]`` (the frames of
     :func:`~torchcmtm.frame_motion`: merged links, tool points).
@@ -743,7 +747,7 @@ def frame_motion_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
 
 
 def frame_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
-                   reference: str = "local", coords: str = "tangent") -> Tensor:
+                   reference: str = "local", *, coords: str = "tangent") -> Tensor:
     """Velocity Jacobian ``J_f (*B, F, 6, nv)`` of named frames: ``[v; w]_f = J_f psi``
     (Pinocchio's ``getFrameJacobian``), in one of Pinocchio's ``reference`` frames:
 
@@ -808,7 +812,7 @@ def _frame_motion(model: Model, frames: Sequence[str] | str, q: Tensor, qd: Tens
 
 
 def classical_acceleration_jacobian(model: Model, frames: Sequence[str] | str, q: Tensor,
-                                    qd: Tensor | None = None, qdd: Tensor | None = None,
+                                    qd: Tensor | None = None, qdd: Tensor | None = None, *,
                                     coords: str = "tangent", gravity=None) -> Jacobian:
     """Jacobian of named frames' classical acceleration ``a_c = [a + w x u; wd]``.
 
@@ -854,7 +858,7 @@ def _pair_blocks(model: Model, sel: Tensor, H: Tensor, C: Tensor) -> Tensor:
 
 
 def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
-                        qdd: Tensor | None = None, coords: str = "tangent", links=None,
+                        qdd: Tensor | None = None, *, coords: str = "tangent", links=None,
                         gravity=GRAVITY) -> Jacobian:
     """Jacobian ``L_j`` of every link's inertial force ``f_j`` (eqs. 60-64, corrected D).
 
@@ -873,7 +877,7 @@ def link_force_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
-                          qdd: Tensor | None = None, coords: str = "tangent", links=None,
+                          qdd: Tensor | None = None, *, coords: str = "tangent", links=None,
                           gravity=GRAVITY, f_ext: Tensor | None = None) -> Jacobian:
     """Jacobian ``N_j`` of every joint's constraint wrench ``f_j^{p(j)}`` (eqs. 66-78).
 
@@ -944,7 +948,7 @@ def _in_state_chunks(run, model: Model, vectors: dict[str, Tensor], batch, gravi
 
 
 def torque_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
-                    qdd: Tensor | None = None, coords: str = "tangent",
+                    qdd: Tensor | None = None, *, coords: str = "tangent",
                     rows: Sequence[int | str] | int | str | None = None, gravity=GRAVITY,
                     f_ext: Tensor | None = None, chunk_size: int | None = -1) -> Jacobian:
     """``d tau / d(q, qd, qdd)`` = ``K^T N`` (eqs. 39, 78), each ``(*B, nv, nv)``, with
@@ -1042,7 +1046,7 @@ def _vjp_weights(u: Tensor, nu: Tensor, sigma: Tensor, delta: Tensor, z: Tensor)
 
 
 def torque_vjp(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | None, grad: Tensor,
-               coords: str = "tangent", gravity=GRAVITY, f_ext: Tensor | None = None,
+               *, coords: str = "tangent", gravity=GRAVITY, f_ext: Tensor | None = None,
                chunk_size: int | None = -1) -> Jacobian:
     """``grad^T d tau / d(q, qd, qdd)`` in O(N) per sample, without forming the Jacobian.
 

@@ -243,7 +243,7 @@ def _outputs(model: Model, coords: str, wrenches: bool, q: Tensor, qd: Tensor, q
     """``tau`` or ``(tau, f_joint)``; with coords "q", ``qd``, ``qdd`` are qdot, qddot."""
     if coords == "q":
         qd, qdd = velocity_from_qdot(model, q, qd, qdd)
-    dyn = inverse_dynamics(model, q, qd, qdd, gravity, f_ext)
+    dyn = inverse_dynamics(model, q, qd, qdd, gravity=gravity, f_ext=f_ext)
     return (dyn.tau, dyn.f_joint) if wrenches else dyn.tau
 
 
@@ -428,8 +428,9 @@ class InverseDynamicsFunction(torch.autograd.Function):
 
 
 def inverse_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None = None,
-                        qdd: Tensor | None = None, gravity=GRAVITY, f_ext: Tensor | None = None,
-                        coords: str = "tangent", return_wrenches: bool = False,
+                        qdd: Tensor | None = None, *, gravity=GRAVITY,
+                        f_ext: Tensor | None = None, coords: str = "tangent",
+                        return_wrenches: bool = False,
                         analytical_grad: bool = True):
     """Joint torques, differentiated by the analytical Jacobians (or plain autograd).
 
@@ -527,8 +528,9 @@ class InverseDynamics(nn.Module):
         qdot, qddot; f_ext (*B, L, 6) local link wrenches or None
         (:func:`inverse_dynamics_ad`)."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
-        return inverse_dynamics_ad(model, q, qd, qdd, self.gravity, f_ext, self.coords,
-                                   self.return_wrenches, self.analytical_grad)
+        return inverse_dynamics_ad(model, q, qd, qdd, gravity=self.gravity, f_ext=f_ext,
+                                   coords=self.coords, return_wrenches=self.return_wrenches,
+                                   analytical_grad=self.analytical_grad)
 
     def extra_repr(self) -> str:
         return (f"coords={self.coords!r}, analytical_grad={self.analytical_grad}, "
@@ -590,11 +592,12 @@ class TorqueJacobian(nn.Module):
         the layer's coordinates (see the class doc); f_ext (*B, L, 6) or None."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, qdd=qdd, f_ext=f_ext)
         if self.coords == "tangent":
-            return torque_jacobian(model, q, qd, qdd, "tangent", self.rows, self.gravity, f_ext)
+            return torque_jacobian(model, q, qd, qdd, rows=self.rows, gravity=self.gravity,
+                                   f_ext=f_ext)
         q, qd, qdd = _broadcast_state(model, q, qd, qdd)
         return _q_coords_jacobian(
-            model, lambda psi, psid: torque_jacobian(model, q, psi, psid, "tangent", self.rows,
-                                                     self.gravity, f_ext),
+            model, lambda psi, psid: torque_jacobian(model, q, psi, psid, rows=self.rows,
+                                                     gravity=self.gravity, f_ext=f_ext),
             q, qd, qdd, self.gravity, f_ext)
 
 

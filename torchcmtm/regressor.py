@@ -159,13 +159,13 @@ def _kinematics(model: Model, q, qd, qdd, gravity) -> Kinematics:
 
 
 def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
-                           qdd: Tensor | None = None, gravity=GRAVITY) -> Tensor:
+                           qdd: Tensor | None = None, *, gravity=GRAVITY) -> Tensor:
     """Joint-torque regressor ``Y (*B, nv, 10 L)``: ``tau = Y @ pi`` (eqs. 13, 38, 39).
 
     ``Y[r, 10k:10k+10] = a_r^T A_k^{-T} Phi(v_k, vd_k)`` if link k is link(r) or one of its
     descendants, else 0 (``a_r``: world axis of DoF r).  With ``pi =
     inertial_parameters(model)``, ``Y @ pi`` equals ``inverse_dynamics(model, q, qd,
-    qdd, gravity).tau`` less the rotor inertias' ``model.armature * qdd`` (the rigid
+    qdd, gravity=gravity).tau`` less the rotor inertias' ``model.armature * qdd`` (the rigid
     bodies' torques; to identify rotor inertias, append the columns ``diag(qdd)`` and use
     :func:`base_columns`); Y equals Pinocchio's ``computeJointTorqueRegressor``.
 
@@ -183,7 +183,7 @@ def joint_torque_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
 
 
 def joint_wrench_regressor(model: Model, q: Tensor, qd: Tensor | None = None,
-                           qdd: Tensor | None = None, gravity=GRAVITY) -> Tensor:
+                           qdd: Tensor | None = None, *, gravity=GRAVITY) -> Tensor:
     """Joint-wrench regressor ``Y_f (*B, L, 6, 10 L)``: ``f_joint = Y_f @ pi`` (eq. 38).
 
     ``Y_f[j, :, 10k:10k+10] = A_j^T A_k^{-T} Phi(v_k, vd_k)`` for k in the subtree of j,
@@ -247,7 +247,7 @@ class BaseParameters(NamedTuple):
         return Y[..., self.independent.to(Y.device)]
 
 
-def base_columns(W: Tensor, tol: float | None = None) -> BaseParameters:
+def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     """Base parameters of a stacked regressor ``W (n, p)`` (Gautier's numerical method).
 
     W is usually ``Y.flatten(0, -2)`` of :func:`joint_torque_regressor` (p = 10 L), or that
@@ -306,7 +306,7 @@ def _random_states(model: Model, n: int, generator: torch.Generator | None
     return tuple(x.to(model.device) for x in (lo + (hi - lo) * u, qd, qdd))
 
 
-def base_parameters(model: Model, n_samples: int = 100, gravity=GRAVITY,
+def base_parameters(model: Model, *, n_samples: int = 100, gravity=GRAVITY,
                     tol: float | None = None, generator: torch.Generator | None = None
                     ) -> BaseParameters:
     """The model's base parameters: :func:`base_columns` of the joint-torque regressors of
@@ -344,8 +344,8 @@ def base_parameters(model: Model, n_samples: int = 100, gravity=GRAVITY,
     model = model.to(torch.float64)
     if isinstance(gravity, Tensor):
         gravity = gravity.to(torch.float64)
-    Y = joint_torque_regressor(model, *_random_states(model, n, generator), gravity)
-    return base_columns(Y.flatten(0, 1), tol)
+    Y = joint_torque_regressor(model, *_random_states(model, n, generator), gravity=gravity)
+    return base_columns(Y.flatten(0, 1), tol=tol)
 
 
 __all__ = [

@@ -205,7 +205,7 @@ def _solve_parts(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
     return q, qd, qdd, chol
 
 
-def forward_dynamics(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+def forward_dynamics(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, *,
                      gravity=GRAVITY, f_ext: Tensor | None = None) -> Tensor:
     """Joint accelerations ``qdd = M(q)^{-1} (tau - b(q, qd))`` of a batch of states.
 
@@ -270,7 +270,7 @@ def _derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, gravit
     return der, qd, psidot
 
 
-def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+def forward_dynamics_derivatives(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, *,
                                  gravity=GRAVITY, f_ext: Tensor | None = None,
                                  coords: str = "tangent") -> ForwardDynamicsDerivatives:
     """Forward dynamics and its analytical derivatives w.r.t. (q, qd, tau).
@@ -311,9 +311,9 @@ def _layer_output(model: Model, coords: str, q: Tensor, qd: Tensor, tau: Tensor,
                   gravity: Tensor | None, f_ext: Tensor | None) -> Tensor:
     """``psidot`` of (q, psi, tau), or with coords "q" ``qddot`` of (q, qdot, tau)."""
     if coords == "tangent":
-        return forward_dynamics(model, q, qd, tau, gravity, f_ext)
+        return forward_dynamics(model, q, qd, tau, gravity=gravity, f_ext=f_ext)
     psi = velocity_from_qdot(model, q, qd, torch.zeros_like(qd))[0]
-    psidot = forward_dynamics(model, q, psi, tau, gravity, f_ext)
+    psidot = forward_dynamics(model, q, psi, tau, gravity=gravity, f_ext=f_ext)
     jet = _coordinate_jet(_jet_groups(model, q, psi, psidot, qdot=qd))
     return psidot if jet is None else _with_columns(psidot, jet.dofs, jet.qddot)
 
@@ -383,14 +383,15 @@ class ForwardDynamicsFunction(torch.autograd.Function):
 
         loads = [k for k in (0, 1) if need[3 + k]]            # gravity, f_ext: not in M
         if loads:
-            pull(loads, lambda m, gr, fe: inverse_dynamics(m, q, psi, psidot, gr, fe).tau, -lam)
+            pull(loads, lambda m, gr, fe: inverse_dynamics(m, q, psi, psidot, gravity=gr,
+                                                           f_ext=fe).tau, -lam)
         wanted = [k for k in range(2, len(others)) if need[3 + k]]
         if wanted:
             pull(wanted, lambda m, gr, fe: _layer_output(m, coords, q, qd, tau, gr, fe), grad)
         return (None, None, *out, *rest)
 
 
-def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor,
+def forward_dynamics_ad(model: Model, q: Tensor, qd: Tensor | None, tau: Tensor, *,
                         gravity=GRAVITY, f_ext: Tensor | None = None, coords: str = "tangent",
                         analytical_grad: bool = True) -> Tensor:
     """Forward dynamics differentiated by the analytical derivatives (or plain autograd).
@@ -453,8 +454,8 @@ class ForwardDynamics(nn.Module):
         (*B, nv) (psi, or qdot; zeros if None) under torques tau (*B, nv) and f_ext
         (*B, L, 6) or None (:func:`forward_dynamics_ad`)."""
         model = _model_for(self.robot, self.gravity, q=q, qd=qd, tau=tau, f_ext=f_ext)
-        return forward_dynamics_ad(model, q, qd, tau, self.gravity, f_ext, self.coords,
-                                   self.analytical_grad)
+        return forward_dynamics_ad(model, q, qd, tau, gravity=self.gravity, f_ext=f_ext,
+                                   coords=self.coords, analytical_grad=self.analytical_grad)
 
     def extra_repr(self) -> str:
         return f"coords={self.coords!r}, analytical_grad={self.analytical_grad}"
@@ -607,7 +608,8 @@ def _step_torques(model: Model, tau, n_steps, batch: torch.Size
 
 
 def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: float,
-            n_steps: int | None = None, gravity=GRAVITY, f_ext: Tensor | Callable | None = None,
+            n_steps: int | None = None, *, gravity=GRAVITY,
+            f_ext: Tensor | Callable | None = None,
             analytical_grad: bool = False) -> Rollout:
     """Simulate with the semi-implicit Euler scheme on the joint group.
 
@@ -665,7 +667,7 @@ def rollout(model: Model, q0: Tensor, qd0: Tensor, tau: Tensor | Callable, dt: f
     qs, qds, qdds, taus = [q], [qd], [], []
     for k in range(steps):
         tau_k = torque(k, q, qd)
-        qdd = forward_dynamics_ad(model, q, qd, tau_k, gravity, wrench(k, q, qd),
+        qdd = forward_dynamics_ad(model, q, qd, tau_k, gravity=gravity, f_ext=wrench(k, q, qd),
                                   analytical_grad=analytical_grad)
         qd = qd + dt * qdd
         q = integrate(model, q, dt * qd)

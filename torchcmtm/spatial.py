@@ -31,6 +31,7 @@ Notation table (code name -> symbol -> equation):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -52,41 +53,73 @@ def _levi_civita() -> list[list[list[float]]]:
     return E
 
 
-_SKEW = torch.tensor(_levi_civita(), dtype=torch.float64).reshape(3, 9)
-_MOTION = torch.zeros(6, 6, 6, dtype=torch.float64)
-_FORCE = torch.zeros(6, 6, 6, dtype=torch.float64)
-for _k in range(3):
-    _S = _SKEW[_k].reshape(3, 3)
-    _MOTION[3 + _k, :3, :3] = _S      # [w x] blocks on the diagonal
-    _MOTION[3 + _k, 3:, 3:] = _S
-    _MOTION[_k, :3, 3:] = _S          # [v x] top right
-    _FORCE[_k, :3, 3:] = _S           # [f x] top right and bottom left
-    _FORCE[_k, 3:, :3] = _S
-    _FORCE[3 + _k, 3:, 3:] = _S       # [n x] bottom right
-_INERTIA = torch.zeros(13, 6, 6, dtype=torch.float64)  # (m, h, Ibar) -> M of eq. (11)
-_INERTIA[0, :3, :3] = torch.eye(3, dtype=torch.float64)
-for _k in range(3):
-    _S = _SKEW[_k].reshape(3, 3)
-    _INERTIA[1 + _k, :3, 3:] = -_S
-    _INERTIA[1 + _k, 3:, :3] = _S
-for _k in range(9):
-    _INERTIA[4 + _k, 3 + _k // 3, 3 + _k % 3] = 1.0
-_MOTION, _FORCE = _MOTION.reshape(6, 36), _FORCE.reshape(6, 36)
-_INERTIA = _INERTIA.reshape(13, 36)
-_STRUCTURE = {"_SKEW": _SKEW, "_MOTION": _MOTION, "_FORCE": _FORCE, "_INERTIA": _INERTIA}
+def _place(table: list[list[float]], row: int, r0: int, c0: int, block: list[list[float]],
+           sign: float = 1.0) -> None:
+    """Write ``sign * block`` (3 x 3) at rows ``r0:r0+3``, columns ``c0:c0+3`` of the 6 x 6
+    matrix stored row-major in ``table[row]``."""
+    for i in range(3):
+        for j in range(3):
+            table[row][6 * (r0 + i) + c0 + j] = sign * block[i][j]
+
+
+def _skew_table() -> list[list[float]]:
+    """(3, 9): ``[x x]`` (row-major) ``= x @ table`` (eq. 3)."""
+    return [[e for r in E_k for e in r] for E_k in _levi_civita()]
+
+
+def _motion_table() -> list[list[float]]:
+    """(6, 36): ``[v .]`` (row-major) ``= v @ table`` (eq. 8): ``[w x]`` on the diagonal,
+    ``[v x]`` top right."""
+    E, T = _levi_civita(), [[0.0] * 36 for _ in range(6)]
+    for k in range(3):
+        _place(T, 3 + k, 0, 0, E[k])
+        _place(T, 3 + k, 3, 3, E[k])
+        _place(T, k, 0, 3, E[k])
+    return T
+
+
+def _force_table() -> list[list[float]]:
+    """(6, 36): ``[f .]`` (row-major) ``= f @ table`` (eq. 16): ``[f x]`` top right and bottom
+    left, ``[n x]`` bottom right."""
+    E, T = _levi_civita(), [[0.0] * 36 for _ in range(6)]
+    for k in range(3):
+        _place(T, k, 0, 3, E[k])
+        _place(T, k, 3, 0, E[k])
+        _place(T, 3 + k, 3, 3, E[k])
+    return T
+
+
+def _inertia_table() -> list[list[float]]:
+    """(13, 36): ``M`` of eq. (11) (row-major) ``= [m, h, Ibar (row-major)] @ table``."""
+    E, T = _levi_civita(), [[0.0] * 36 for _ in range(13)]
+    for i in range(3):
+        T[0][7 * i] = 1.0                                          # m E
+    for k in range(3):
+        _place(T, 1 + k, 0, 3, E[k], -1.0)                         # -[h x]
+        _place(T, 1 + k, 3, 0, E[k])                               # [h x]
+    for k in range(9):
+        T[4 + k][6 * (3 + k // 3) + 3 + k % 3] = 1.0               # Ibar
+    return T
+
+
 _CONSTANTS = SharedCache(1024)
 
 
-def _constant(name: str, like: Tensor, table: dict | None = None) -> Tensor:
-    """A structure tensor of ``table`` (default: this module's) in the dtype and device of
-    ``like``, cached (:class:`~torchcmtm._cache.SharedCache`: under ``torch.compile`` a
-    constant of the graph, so that tracing does not break here)."""
-    table = _STRUCTURE if table is None else table
+def _constant(build: Callable[..., list], like: Tensor, *args: int) -> Tensor:
+    """The constant table ``build(*args)`` (nested lists of floats) as a tensor in the dtype
+    and device of ``like``, cached (:class:`~torchcmtm._cache.SharedCache`).
+
+    ``build`` computes the table from literals in its own code, so that under
+    ``torch.compile``, which traces it, the tensor is a constant of the graph on ``like``'s
+    device, guarded by a few checks of the functions only: a module-level tensor would be an
+    input of the graph, converted (on a GPU, copied from the host) in every call, and each
+    entry of a module-level list would be guarded.
+    """
     if not like.is_floating_point():
         raise TypeError(f"expected a floating-point tensor, got dtype {like.dtype} (integer "
                         "input would truncate the constants)")
-    return _CONSTANTS.get((id(table), name, like.dtype, like.device),
-                          lambda: table[name].to(dtype=like.dtype, device=like.device))
+    return _CONSTANTS.get((build, args, like.dtype, like.device),
+                          lambda: torch.tensor(build(*args), dtype=like.dtype, device=like.device))
 
 
 def _require_shape(name: str, x: Tensor, trailing: tuple[int, ...]) -> None:
@@ -114,7 +147,7 @@ def skew(x: Tensor) -> Tensor:
 
     x: (*, 3) -> (*, 3, 3); one matrix product with a constant structure tensor.
     """
-    return (x @ _constant("_SKEW", x)).unflatten(-1, (3, 3))
+    return (x @ _constant(_skew_table, x)).unflatten(-1, (3, 3))
 
 
 def A_matrix(R: Tensor, p: Tensor) -> Tensor:
@@ -135,7 +168,7 @@ def motion_cross(v: Tensor) -> Tensor:
 
     v: (*, 6) -> (*, 6, 6); ``motion_cross(v1) @ v2`` is the product v1 . v2 (Lie bracket).
     """
-    return (v @ _constant("_MOTION", v)).unflatten(-1, (6, 6))
+    return (v @ _constant(_motion_table, v)).unflatten(-1, (6, 6))
 
 
 def matmul_motion_cross(X: Tensor, v: Tensor) -> Tensor:
@@ -160,7 +193,7 @@ def force_cross(f: Tensor) -> Tensor:
     f: (*, 6) -> (*, 6, 6).  It satisfies ``[v .]^T f = +[f .] v`` (the identity of eq. 16 as
     corrected in docs/equations.md sec. 1).
     """
-    return (f @ _constant("_FORCE", f)).unflatten(-1, (6, 6))
+    return (f @ _constant(_force_table, f)).unflatten(-1, (6, 6))
 
 
 def inertia_matrix(mass: Tensor, com: Tensor, inertia_com: Tensor) -> Tensor:
@@ -220,7 +253,7 @@ def inertia_matrix_from_params(m: Tensor, h: Tensor, Ibar: Tensor) -> Tensor:
     batch = torch.broadcast_shapes(m.shape, h.shape[:-1], Ibar.shape[:-2])
     packed = torch.cat((m.expand(batch)[..., None], h.expand(batch + (3,)),
                         Ibar.expand(batch + (3, 3)).flatten(-2)), dim=-1)
-    return (packed @ _constant("_INERTIA", packed)).unflatten(-1, (6, 6))
+    return (packed @ _constant(_inertia_table, packed)).unflatten(-1, (6, 6))
 
 
 def D_matrix(M: Tensor, v: Tensor) -> Tensor:
@@ -326,24 +359,25 @@ def force_cross_vec(f: Tensor, u: Tensor) -> Tensor:
 # --- SO(3) exponential and right Jacobian with small-angle series ---------------------------
 
 
-def _series_coefficients(deriv: int) -> Tensor:
+def _series_coefficients(deriv: int) -> list[list[float]]:
     """(terms, 3) Horner coefficients, highest power first, of ``d^deriv/ds^deriv sum_k
     (-1)^k s^k / (2k + first)!`` for ``first = 1, 2, 3`` (columns)."""
     rows = []
     for k in range(deriv, _SERIES_TERMS):
         scale = math.prod(range(k - deriv + 1, k + 1))
         rows.append([(-1) ** k / math.factorial(2 * k + first) * scale for first in (1, 2, 3)])
-    return torch.tensor(rows[::-1], dtype=torch.float64)
+    return rows[::-1]
 
 
-_SERIES = {f"_SERIES_{d}": _series_coefficients(d) for d in range(3)}
-_SERIES["_SERIES_ORDERS"] = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+def _series_orders() -> list[float]:
+    """The orders ``n = 1, 2, 3`` of the three functions of :func:`so3_coefficients`."""
+    return [1.0, 2.0, 3.0]
 
 
 def _series(s: Tensor, deriv: int) -> Tensor:
     """The three series of :func:`_series_coefficients` at s (*,) by Horner's rule, all at
     once: (3, *)."""
-    C = _constant(f"_SERIES_{deriv}", s, _SERIES)
+    C = _constant(_series_coefficients, s, deriv)
     C = C.reshape(C.shape + (1,) * s.ndim)                             # (terms, 3, 1...)
     out = C[0].expand((3,) + s.shape)
     for c in C[1:]:
@@ -379,7 +413,7 @@ def so3_coefficients(s: Tensor, deriv: int = 0) -> tuple[Tensor, Tensor, Tensor]
         g.append(torch.stack((cs, sn, omc)))
     if deriv == 2:
         g.append(torch.stack((-sn, cs, sn)))
-    n = _constant("_SERIES_ORDERS", s, _SERIES).reshape((3,) + (1,) * s.ndim)
+    n = _constant(_series_orders, s).reshape((3,) + (1,) * s.ndim)
     if deriv == 0:
         big = g[0] * powers[0]
     elif deriv == 1:
