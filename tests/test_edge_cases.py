@@ -290,30 +290,34 @@ def test_bad_inputs_raise_clear_errors():
 
 
 OPTIONS = {"gravity", "f_ext", "coords", "rows", "links", "chunk_size", "tol", "generator",
-           "n_samples", "return_wrenches", "analytical_grad"}
+           "n_samples", "return_wrenches", "analytical_grad", "centred", "inclusive",
+           "learnable"}
 
 
-def _public_functions() -> dict:
-    """The functions of ``tc.__all__`` and of the public modules' ``__all__``, by name, but
-    the input checkers (``check_loads(model, gravity, f_ext, batch)`` checks its data)."""
+def _public_callables() -> dict:
+    """The functions and module constructors of ``tc.__all__`` and of the public modules'
+    ``__all__``, by qualified name, except the input checkers (``check_loads(model,
+    gravity, f_ext, batch)`` checks its data)."""
     found = {}
     for module in [tc] + [importlib.import_module(f"torchcmtm.{m.name}")
                           for m in pkgutil.iter_modules(tc.__path__) if m.name[0] != "_"]:
         for name in getattr(module, "__all__", ()):
             f = getattr(module, name)
-            if inspect.isfunction(f) and not name.startswith("check_"):
+            if inspect.isclass(f) and issubclass(f, torch.nn.Module):
+                found[f"{f.__module__}.{name}"] = f.__init__
+            elif inspect.isfunction(f) and not name.startswith("check_"):
                 found[f"{f.__module__}.{name}"] = f
     return found
 
 
-@pytest.mark.parametrize("name", sorted(_public_functions()))
+@pytest.mark.parametrize("name", sorted(_public_callables()))
 def test_options_after_the_state_are_keyword_only(name):
-    """Loads and options (gravity, f_ext, coords, rows, ...) are keyword-only in every
-    public function, as in the layers' constructors, so that a gravity vector or an f_ext
-    given in another function's positional order is refused instead of read as another
-    option.  frame_jacobian's ``reference`` stays positional, as in Pinocchio's
-    getFrameJacobian."""
-    params = inspect.signature(_public_functions()[name]).parameters.values()
+    """Loads and options (gravity, f_ext, coords, rows, centred, learnable, ...) are
+    keyword-only in every public function and module constructor, so that a gravity
+    vector or an f_ext given in another function's positional order is refused instead of
+    read as another option.  (frame_jacobian's ``reference`` is not among them: it may be
+    positional, as in Pinocchio's getFrameJacobian.)"""
+    params = inspect.signature(_public_callables()[name]).parameters.values()
     positional = [p.name for p in params if p.name in OPTIONS
                   and p.kind is not inspect.Parameter.KEYWORD_ONLY]
     assert positional == []

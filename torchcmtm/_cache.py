@@ -7,9 +7,9 @@ one would be wrapped at the transform's level, which it must not outlive).  The 
 Python data and module constants only, so neither changes their values.  While
 ``torch.compile`` traces, or under a dispatch mode such as ``FakeTensorMode``, the cache is
 neither read nor filled: the value is built afresh (a constant of the graph, a fake tensor).
-So builds start from Python data computed in the build's own code, not from module-level
-tensors or lists: traced, such a tensor would be an input of the graph, converted (on a GPU,
-copied from the host) in every call, and each entry of such a list would be guarded.
+A traced build that started from a module-level tensor would make it an input of the
+graph, converted (on a GPU, copied from the host) in every call: ``spatial._constant``
+builds its tables by functions from literals instead.
 """
 
 from __future__ import annotations

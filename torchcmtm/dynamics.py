@@ -144,7 +144,7 @@ def _inverse_dynamics(model: Model, q: Tensor, qd: Tensor | None, qdd: Tensor | 
     that start from its poses (the recursion itself is local and the same)."""
     q, qd, qdd, batch = as_state(model, q, qd, qdd)
     base_acc, f_ext, _ = check_loads(model, gravity, f_ext, batch)
-    kin = kinematics(model, q, qd, qdd, base_acc, centred)
+    kin = kinematics(model, q, qd, qdd, base_acc, centred=centred)
     f_link = link_forces(model, kin.v, kin.vd, f_ext=f_ext)
     f_joint = joint_forces(model, kin, f_link)
     tau = f_joint.flatten(-2) @ model.K_full + model.armature * qdd       # eq. 39, rotors

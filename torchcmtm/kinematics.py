@@ -165,7 +165,7 @@ def subtree_sum(model: Model, x: Tensor, dim: int) -> Tensor:
     return from_levels(model, parts, dim)
 
 
-def ancestor_sum(model: Model, x: Tensor, dim: int, inclusive: bool = False) -> Tensor:
+def ancestor_sum(model: Model, x: Tensor, dim: int, *, inclusive: bool = False) -> Tensor:
     """``y_k = sum_{j in P(k)} x_j``: sums of a per-link tensor over each link's strict
     ancestors (zero at the roots), or with ``inclusive`` over ``P^(k)``, the link and its
     ancestors (eq. 33); level-by-level forward pass, accumulated as :func:`subtree_sum`.
@@ -207,7 +207,7 @@ def joint_poses(model: Model, q: Tensor) -> tuple[Tensor, Tensor]:
     return mm(model.R_off, R_J), model.p_off + rot(model.R_off, p_J)
 
 
-def link_poses(model: Model, q: Tensor, centred: bool = False
+def link_poses(model: Model, q: Tensor, *, centred: bool = False
                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """World poses by the pose chain ``A_j = A_{p(j)} A_j^{p(j)}`` (eq. 44, corrected).
 
@@ -239,7 +239,7 @@ def link_poses(model: Model, q: Tensor, centred: bool = False
 
 
 def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tensor | None,
-               centred: bool = False) -> Kinematics:
+               *, centred: bool = False) -> Kinematics:
     """CMTM chain ``X_j = X_{p(j)} X_j^{p(j)}`` with base ``X_0 = X(E, 0, base_acc)``.
 
     Unchecked core of :func:`forward_kinematics`.  q (*B, nq), qd, qdd (*B, nv),
@@ -251,7 +251,7 @@ def kinematics(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, base_acc: Tenso
     if base_acc is not None:
         batch = torch.broadcast_shapes(batch, base_acc.shape[:-1])
     L = model.n_links
-    R, p, R_rel, p_rel = link_poses(model, q, centred)
+    R, p, R_rel, p_rel = link_poses(model, q, centred=centred)
     v_rel = (qd @ model.K_full.T).unflatten(-1, (L, 6))
     a_rel = (qdd @ model.K_full.T).unflatten(-1, (L, 6))
     R, R_rel = (x.expand(batch + (L, 3, 3)) for x in (R, R_rel))

@@ -97,7 +97,7 @@ class ModelModule(nn.Module):
     differentiate the model's own tensors.
     """
 
-    def __init__(self, model: Model, learnable: Sequence[str] = ()):
+    def __init__(self, model: Model, *, learnable: Sequence[str] = ()):
         super().__init__()
         check_model(model)
         if isinstance(learnable, str):

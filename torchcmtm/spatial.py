@@ -109,7 +109,7 @@ def _constant(build: Callable[..., list], like: Tensor, *args: int) -> Tensor:
     """The constant table ``build(*args)`` (nested lists of floats) as a tensor in the dtype
     and device of ``like``, cached (:class:`~torchcmtm._cache.SharedCache`).
 
-    ``build`` computes the table from literals in its own code, so that under
+    ``build`` computes the table from literals and module-level scalars, so that under
     ``torch.compile``, which traces it, the tensor is a constant of the graph on ``like``'s
     device, guarded by a few checks of the functions only: a module-level tensor would be an
     input of the graph, converted (on a GPU, copied from the host) in every call, and each
