@@ -65,6 +65,18 @@ def rel_err(a, b) -> float:
         b.flatten()))))
 
 
+def tensors_in(obj) -> list[torch.Tensor]:
+    """The tensors of ``obj``: a tensor, or lists, tuples (NamedTuples too) and dicts of
+    them, nested; other values hold none."""
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    if isinstance(obj, dict):
+        obj = list(obj.values())
+    if isinstance(obj, (list, tuple)):
+        return [t for o in obj for t in tensors_in(o)]
+    return []
+
+
 @functools.cache
 def cached_pin_model(name: str):
     """:func:`pin_model`, built once per session (do not mutate it)."""

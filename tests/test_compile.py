@@ -12,7 +12,7 @@ import shutil
 
 import pytest
 import torch
-from robots import random_state, rel_err, tree
+from robots import random_state, rel_err, tensors_in, tree
 
 import torchcmtm as tc
 from torchcmtm.jacobians import _force_block_map
@@ -46,17 +46,6 @@ def problem(request):
     return model, (q, qd, qdd, w)
 
 
-def _tensors(obj) -> list[torch.Tensor]:
-    """The tensors of ``obj``: a tensor, or lists, tuples and dicts of them, nested."""
-    if isinstance(obj, torch.Tensor):
-        return [obj]
-    if isinstance(obj, dict):
-        obj = list(obj.values())
-    if isinstance(obj, (list, tuple)):
-        return [t for o in obj for t in _tensors(o)]
-    return []
-
-
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_compiles_to_one_graph_equal_to_eager(problem, name):
     """One graph, equal to eager, whose tensor inputs are the arguments and the model's
@@ -65,7 +54,7 @@ def test_compiles_to_one_graph_equal_to_eager(problem, name):
     inputs' device, not module tensors that the graph would convert, or on a GPU copy from
     the host, in every call."""
     model, x = problem
-    own = _tensors(list(x)) + _tensors(vars(model))
+    own = tensors_in(list(x)) + tensors_in(vars(model))
     foreign = []
     aot_eager = torch._dynamo.lookup_backend("aot_eager")
 

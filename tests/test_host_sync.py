@@ -28,7 +28,7 @@ from collections import Counter
 
 import pytest
 import torch
-from robots import build_torch, random_spec
+from robots import build_torch, random_spec, tensors_in
 from torch.overrides import TorchFunctionMode
 
 import torchcmtm as tc
@@ -150,21 +150,14 @@ def test_warm_calls_make_no_host_transfers(name):
     assert not traffic.calls, dict(traffic.calls)
 
 
-def _tensors(out) -> list[torch.Tensor]:
-    """The tensors of a result (a tensor or nested tuples of them, NamedTuples included)."""
-    if isinstance(out, torch.Tensor):
-        return [out]
-    return [x for part in out for x in _tensors(part)]
-
-
 META_CASES = _cases(MODEL.to(device="meta"))
 
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name):
-    expected = [(x.shape, x.dtype) for x in _tensors(CASES[name]())]
+    expected = [(x.shape, x.dtype) for x in tensors_in(CASES[name]())]
     for _ in range(2):                        # the first call fills that device's caches
-        out = _tensors(META_CASES[name]())
+        out = tensors_in(META_CASES[name]())
         assert [(x.shape, x.dtype) for x in out] == expected
         assert {x.device.type for x in out} == {"meta"}
 

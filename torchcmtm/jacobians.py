@@ -428,7 +428,7 @@ def _masked(mask: Tensor, x: Tensor) -> Tensor:
 def _on_ancestor_columns(model: Model, sel: Tensor, x: Tensor) -> Tensor:
     """``x (*B, n, k, 3 nv)`` of links ``sel`` with 0 in the columns (of all three blocks) of
     the DoFs whose link is not in ``P^(j)``, link j and its ancestors (eq. 33)."""
-    return _masked(model.ancestors[sel][:, model.dof_link].repeat(1, 3)[:, None, :], x)
+    return _masked(model.link_anc_cols[sel][:, None, :], x)
 
 
 # --- coordinate maps (docs/equations.md sec. 6) ---------------------------------------------
@@ -893,11 +893,10 @@ def joint_wrench_jacobian(model: Model, q: Tensor, qd: Tensor | None = None,
     C = _force_columns(model, wm)
     H, f_joint = _composite(model, wm.R, wm.p, wm.nu, wm.alpha, f_ext)
     blocks = _pair_blocks(model, sel, H, _flat_columns(C))
-    desc = (model.ancestors.T[sel] & ~model.ancestors[sel])[:, model.dof_link]
     Psi = _flat_columns(_descendant_columns(wm.a, C, model.per_dof(H, -3),
                                             model.per_dof(f_joint, -2)))
     Psi = Psi.unsqueeze(-3)
-    blocks = blocks + _masked(desc.repeat(1, 3)[:, None, :], Psi)
+    blocks = blocks + _masked(model.link_desc_cols[sel][:, None, :], Psi)
     jac = _split(_to_local_wrench(wm, sel, blocks))
     return _to_q_coords(jac, coordinate_jet(model, q, qd, qdd)) if coords == "q" else jac
 

@@ -196,8 +196,11 @@ def _build_structure_tables(parents: tuple[int, ...], joint_types: tuple[JointTy
     T["desc_dof"] = desc_dof = ancestors.T[dl][:, dl] & ~anc_dof    # link(c) strict descendant
     # every DoF pair related (from the Python table: no tensor read, no graph break)
     T["is_chain"] = all(anc[j][k] or anc[k][j] for j in dof_link for k in dof_link)
-    # the same per Jacobian column [theta | psi | psidot], (nv, 3 nv); desc as 0/1 weights
-    T["anc_cols"] = anc_dof.repeat(1, 3)
+    # per link and Jacobian column [theta | psi | psidot], (L, 3 nv): link(c) in P^(j), and
+    # link(c) a strict descendant of j; per DoF row (nv, 3 nv), desc as 0/1 weights
+    T["link_anc_cols"] = link_anc = ancestors[:, dl].repeat(1, 3)
+    T["link_desc_cols"] = (ancestors.T & ~ancestors)[:, dl].repeat(1, 3)
+    T["anc_cols"] = link_anc[dl]
     T["desc_cols"] = desc_dof.repeat(1, 3).to(dtype)
     # joint-type groups for vectorised joint transforms
     type_links, type_dofs = {}, {}

@@ -53,13 +53,18 @@ def _levi_civita() -> list[list[list[float]]]:
     return E
 
 
-def _place(table: list[list[float]], row: int, r0: int, c0: int, block: list[list[float]],
-           sign: float = 1.0) -> None:
-    """Write ``sign * block`` (3 x 3) at rows ``r0:r0+3``, columns ``c0:c0+3`` of the 6 x 6
-    matrix stored row-major in ``table[row]``."""
-    for i in range(3):
-        for j in range(3):
-            table[row][6 * (r0 + i) + c0 + j] = sign * block[i][j]
+def _skew_blocks(n_rows: int, blocks: tuple[tuple[int, int, int, float], ...]
+                 ) -> list[list[float]]:
+    """(n_rows, 36) map of a vector x to a 6 x 6 matrix (row-major) with skew blocks: each
+    ``(first, r0, c0, sign)`` of ``blocks`` puts ``sign [x[first:first+3] x]`` at rows
+    ``r0:r0+3``, columns ``c0:c0+3``."""
+    E, T = _levi_civita(), [[0.0] * 36 for _ in range(n_rows)]
+    for first, r0, c0, sign in blocks:
+        for k in range(3):
+            for i in range(3):
+                for j in range(3):
+                    T[first + k][6 * (r0 + i) + c0 + j] = sign * E[k][i][j]
+    return T
 
 
 def _skew_table() -> list[list[float]]:
@@ -70,33 +75,21 @@ def _skew_table() -> list[list[float]]:
 def _motion_table() -> list[list[float]]:
     """(6, 36): ``[v .]`` (row-major) ``= v @ table`` (eq. 8): ``[w x]`` on the diagonal,
     ``[v x]`` top right."""
-    E, T = _levi_civita(), [[0.0] * 36 for _ in range(6)]
-    for k in range(3):
-        _place(T, 3 + k, 0, 0, E[k])
-        _place(T, 3 + k, 3, 3, E[k])
-        _place(T, k, 0, 3, E[k])
-    return T
+    return _skew_blocks(6, ((3, 0, 0, 1.0), (3, 3, 3, 1.0), (0, 0, 3, 1.0)))
 
 
 def _force_table() -> list[list[float]]:
     """(6, 36): ``[f .]`` (row-major) ``= f @ table`` (eq. 16): ``[f x]`` top right and bottom
     left, ``[n x]`` bottom right."""
-    E, T = _levi_civita(), [[0.0] * 36 for _ in range(6)]
-    for k in range(3):
-        _place(T, k, 0, 3, E[k])
-        _place(T, k, 3, 0, E[k])
-        _place(T, 3 + k, 3, 3, E[k])
-    return T
+    return _skew_blocks(6, ((0, 0, 3, 1.0), (0, 3, 0, 1.0), (3, 3, 3, 1.0)))
 
 
 def _inertia_table() -> list[list[float]]:
-    """(13, 36): ``M`` of eq. (11) (row-major) ``= [m, h, Ibar (row-major)] @ table``."""
-    E, T = _levi_civita(), [[0.0] * 36 for _ in range(13)]
+    """(13, 36): ``M`` of eq. (11) (row-major) ``= [m, h, Ibar (row-major)] @ table``:
+    ``[[m E, -[h x]], [[h x], Ibar]]``."""
+    T = _skew_blocks(13, ((1, 0, 3, -1.0), (1, 3, 0, 1.0)))
     for i in range(3):
         T[0][7 * i] = 1.0                                          # m E
-    for k in range(3):
-        _place(T, 1 + k, 0, 3, E[k], -1.0)                         # -[h x]
-        _place(T, 1 + k, 3, 0, E[k])                               # [h x]
     for k in range(9):
         T[4 + k][6 * (3 + k // 3) + 3 + k % 3] = 1.0               # Ibar
     return T

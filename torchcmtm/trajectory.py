@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ._cache import SharedCache
 from ._checks import as_real, bits_float, check_int, check_layout, float_bits, layout_tensor
+from .spatial import _constant
 
 __all__ = ["bspline_basis", "bspline_support", "BSplineTrajectory"]
 
@@ -139,9 +139,6 @@ def _check_interval(t: Tensor, n_seg: int, t0: float, spacing: float) -> None:
         )
 
 
-_COEFFICIENTS = SharedCache(64)          # (degree, derivative, dtype, device) -> coefficients
-
-
 def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, derivative: int
            ) -> Tensor:
     """Unchecked core of :func:`bspline_basis`.  Times within the rounding tolerance
@@ -159,8 +156,7 @@ def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, deri
     powers = [torch.ones_like(u)]
     for _ in range(n_pow - 1):
         powers.append(powers[-1] * u)
-    coeff = _COEFFICIENTS.get((degree, derivative, t.dtype, t.device), lambda: torch.tensor(
-        _local_coefficients(degree, derivative), dtype=t.dtype, device=t.device))
+    coeff = _constant(_local_coefficients, t, degree, derivative)
     local = torch.stack(powers, dim=-1) @ coeff.T
     if derivative:
         local = local * float(spacing) ** (-derivative)
