@@ -15,14 +15,21 @@ a device, which would make CPU tensors next to a GPU model.
 
 The same calls also run, cold and warm, on a model on the ``meta`` device (tensors without
 data).  There a read of tensor data raises, and so does a CPU tensor combined elementwise,
-concatenated, stacked or index-added with the model's tensors, in cold calls too.  Meta
-kernels do not check the devices of every operator (matrix products, ``gather`` and
-``index_select`` with a CPU operand pass), so this is a partial check of what a GPU run
-checks fully.
+concatenated, stacked or index-added with the model's tensors.  Meta kernels do not check the
+devices of every operator (matrix products, ``gather`` and ``index_select`` with a CPU
+operand pass), so a second probe records every torch call whose tensor arguments lie on more
+than one device, as a CUDA kernel would refuse them (a CPU scalar tensor included, which CUDA
+accepts in elementwise operations only).
+
+Torch runs an autograd Function's ``backward``, and its ``forward`` under a ``torch.func``
+transform, without the caller's function modes; :func:`probing` enters the probe there too,
+so the layers' analytical backward passes are checked like the rest.
 """
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import traceback
 from collections import Counter
 
@@ -30,8 +37,11 @@ import pytest
 import torch
 from robots import build_torch, random_spec, tensors_in
 from torch.overrides import TorchFunctionMode
+from torch.utils._pytree import tree_leaves
 
 import torchcmtm as tc
+from torchcmtm.layers import InverseDynamicsFunction
+from torchcmtm.simulation import ForwardDynamicsFunction
 
 F64 = torch.float64
 # host reads of tensor data, conversions of Python data to tensors, and copies between devices
@@ -49,6 +59,12 @@ def _moves(name: str, args, kwargs) -> bool:
         isinstance(a, (torch.device, str)) for a in args[1:]))
 
 
+def _caller() -> str:
+    """The library line (file:line) that made the current torch call, or "test"."""
+    lib = [f for f in traceback.extract_stack()[:-2] if "torchcmtm" in f.filename]
+    return f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}" if lib else "test"
+
+
 class HostTraffic(TorchFunctionMode):
     """Records the watched calls made within the context, with the library line making them."""
 
@@ -60,10 +76,55 @@ class HostTraffic(TorchFunctionMode):
         name, kwargs = getattr(func, "__name__", ""), kwargs or {}
         if (name in WATCHED or _moves(name, args, kwargs)
                 or (name in FACTORIES and "device" not in kwargs)):
-            lib = [f for f in traceback.extract_stack()[:-1] if "torchcmtm" in f.filename]
-            self.calls[(name, f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}"
-                        if lib else "test")] += 1
+            self.calls[(name, _caller())] += 1
         return func(*args, **kwargs)
+
+
+class DeviceMix(TorchFunctionMode):
+    """Records the torch calls whose tensor arguments (in lists too, as for ``cat``) lie on
+    more than one device, by function, devices and library line."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: Counter = Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        devices = {x.device.type for x in tree_leaves((args, kwargs))
+                   if isinstance(x, torch.Tensor)}
+        if len(devices) > 1:
+            self.calls[(getattr(func, "__name__", str(func)), tuple(sorted(devices)),
+                        _caller())] += 1
+        return func(*args, **kwargs)
+
+
+# the library's autograd Functions, whose forward and backward torch may run without the
+# caller's function modes
+FUNCTIONS = (InverseDynamicsFunction, ForwardDynamicsFunction)
+
+
+def _entering(mode: TorchFunctionMode, method):
+    """``method`` run inside ``mode`` when no function mode is active (torch removed it)."""
+    def run(*args):
+        if torch._C._len_torch_function_stack():
+            return method(*args)
+        with mode:
+            return method(*args)
+    return staticmethod(run)
+
+
+@contextlib.contextmanager
+def probing(mode: TorchFunctionMode, monkeypatch: pytest.MonkeyPatch):
+    """Enters ``mode``, and re-enters it inside the library's Functions' forward and backward
+    (see the module doc)."""
+    for cls in FUNCTIONS:
+        for name in ("forward", "backward"):
+            monkeypatch.setattr(cls, name, _entering(mode, getattr(cls, name)))
+    try:
+        with mode:
+            yield mode
+    finally:
+        monkeypatch.undo()
 
 
 MODEL = build_torch(random_spec(["free", "revolute", "spherical", "prismatic", "revolute",
@@ -128,8 +189,6 @@ def _cases(m):
         "TorqueJacobian": lambda: (layer_J(q, qd, qdd), layer_Jq(q, qd, qdd)),
         "ForwardKinematics": lambda: layer_fk(q),
         "ForwardDynamics_backward": lambda: backward(layer_fd(qg, qd, tau)),
-        # inside the transforms the Function's own calls are not seen on the CPU (the mode
-        # does not reach into it); on a GPU the synchronisation check does
         "InverseDynamics_vmap_jacrev": lambda: torch.func.vmap(torch.func.jacrev(layer_id))(
             q, qd, qdd),
         "ForwardDynamics_vmap_grad": lambda: torch.func.vmap(torch.func.grad(
@@ -141,11 +200,10 @@ CASES = _cases(MODEL)
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_warm_calls_make_no_host_transfers(name):
+def test_warm_calls_make_no_host_transfers(name, monkeypatch):
     call = CASES[name]
     call()                                                    # fills the caches
-    traffic = HostTraffic()
-    with traffic:
+    with probing(HostTraffic(), monkeypatch) as traffic:
         call()
     assert not traffic.calls, dict(traffic.calls)
 
@@ -154,10 +212,12 @@ META_CASES = _cases(MODEL.to(device="meta"))
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name):
+def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name, monkeypatch):
     expected = [(x.shape, x.dtype) for x in tensors_in(CASES[name]())]
     for _ in range(2):                        # the first call fills that device's caches
-        out = tensors_in(META_CASES[name]())
+        with probing(DeviceMix(), monkeypatch) as mix:
+            out = tensors_in(META_CASES[name]())
+        assert not mix.calls, dict(mix.calls)
         assert [(x.shape, x.dtype) for x in out] == expected
         assert {x.device.type for x in out} == {"meta"}
 
@@ -193,3 +253,50 @@ def test_the_probe_sees_conversions_and_host_reads():
         torch.eye(3, device=x.device)
     assert {name for name, _ in traffic.calls} == {"tensor", "as_tensor", "item", "tolist",
                                                     "__bool__", "to", "zeros"}
+
+
+def test_the_device_probe_sees_a_cpu_operand_of_any_operator():
+    a = torch.empty(3, 3, device="meta")
+    with DeviceMix() as mix:
+        a @ torch.ones(3, 3)
+        a.index_select(0, torch.tensor([0]))
+        a[torch.tensor([1])]
+        a + torch.tensor(1.0)
+        a @ a
+    assert {name for name, _, _ in mix.calls} == {"matmul", "index_select", "__getitem__",
+                                                  "add"}
+
+
+class _Functions(TorchFunctionMode):
+    """Counts the torch calls made inside each library function, by qualified name."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: Counter = Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        frame, names = sys._getframe(1), set()
+        while frame is not None:
+            if "torchcmtm" in frame.f_code.co_filename:
+                names.add(frame.f_code.co_qualname)
+            frame = frame.f_back
+        self.calls.update(names)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("name, function", [
+    ("InverseDynamics_backward", "InverseDynamicsFunction"),
+    ("ForwardDynamics_backward", "ForwardDynamicsFunction"),
+    ("InverseDynamics_vmap_jacrev", "InverseDynamicsFunction")])
+def test_the_probes_reach_into_the_functions(name, function, monkeypatch):
+    methods = {(cls, m): cls.__dict__[m] for cls in FUNCTIONS for m in ("forward", "backward")}
+    with _Functions() as plain:
+        CASES[name]()
+    with probing(_Functions(), monkeypatch) as probed:
+        CASES[name]()
+    assert plain.calls[f"{function}.backward"] == 0 < probed.calls[f"{function}.backward"]
+    if "vmap" in name:                        # the transform hides the Function's forward
+        assert plain.calls[f"{function}.forward"] == 0 < probed.calls[f"{function}.forward"]
+    else:
+        assert probed.calls[f"{function}.forward"] == plain.calls[f"{function}.forward"] > 0
+    assert all(cls.__dict__[m] is f for (cls, m), f in methods.items())      # restored
