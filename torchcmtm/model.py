@@ -598,8 +598,9 @@ class Model:
         _check_bool("from_urdf", "floating_base", floating_base)
         _check_bool("from_urdf", "check_inertia", check_inertia)
         tree = read_urdf(source, mimic=mimic, check_inertia=check_inertia)
-        # an inertia accepted by read_urdf(check_inertia=False) was warned about there
-        b = ModelBuilder(name=tree.name, check_inertia=check_inertia)
+        # read_urdf checked every inertia (or, with check_inertia=False, warned about the
+        # inconsistent ones); the builder's rotated copy of the same check is not repeated
+        b = ModelBuilder(name=tree.name, check_inertia=False)
 
         def inertia_of(link_name):
             lk = tree.links[link_name]
