@@ -11,8 +11,8 @@ times ``d tau_0 / d(q, qd, qdd)`` by
 checks that both give the same row, and fits log-log slopes of time against N, for one state
 and for a batch of states.  Run from the repository root::
 
-    python bench/fig2_scaling.py              # N = 4 ... 256, batches 1 and 1024 (~5 min)
-    python bench/fig2_scaling.py --quick      # N <= 64 (~30 s)
+    python bench/fig2_scaling.py              # N = 4 ... 256, batches 1 and 1024 (~4 min)
+    python bench/fig2_scaling.py --quick      # N <= 64 (~1 min)
 
 Writes ``bench/results/fig2_scaling{,_quick}.{csv,json,png}``.
 """

@@ -9,7 +9,7 @@ B-spline of 24 bases 0.1 s apart (2 s, resting at both ends), sampled at 2001 in
 [1, 0, 0] at 2 s).  The gradient reaches the B-spline parameters through
 
 * ``analytical``: :func:`torchcmtm.layers.inverse_dynamics_ad` (``coords="q"``), whose
-  backward is the vector-Jacobian product with ``torchcmtm.torque_jacobian``;
+  backward is the O(N) vector-Jacobian product :func:`torchcmtm.torque_vjp`;
 * ``autograd``: plain autograd through :func:`torchcmtm.inverse_dynamics` (the same call
   with ``analytical_grad=False``).
 

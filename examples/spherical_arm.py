@@ -235,7 +235,7 @@ class ZeroMomentumShape:
         self.model, self.s = model, s
         self.spline = shape_spline(s.shape_basis)
         self.t = time_grid(s.s1_dt)
-        self.pairs = nonadjacent_pairs(6, 2)
+        self.pairs = nonadjacent_pairs(6, min_gap=2)
         self.targets = torch.tensor([p for _, p in WAYPOINTS[1:]], dtype=DTYPE)
         self.k_wp = [round(tw / s.s1_dt) for tw, _ in WAYPOINTS[1:]]
         self.unit = s.s1_waypoint_units[-1]  # m: waypoint errors enter as (error / unit)^2
@@ -253,7 +253,8 @@ class ZeroMomentumShape:
         """
         model, sp = self.model, self.spline
         a = sp.a_p + sp.null_basis @ theta.reshape(sp.z.shape)
-        b0, b1, b2 = (bspline_basis(t, sp.n_basis, DEGREE, 0.0, sp.spacing, r) for r in range(3))
+        b0, b1, b2 = (bspline_basis(t, sp.n_basis, degree=DEGREE, t0=0.0, spacing=sp.spacing,
+                                    derivative=r) for r in range(3))
         zero = t.new_zeros(t.shape[0], 3)
         q = torch.cat((zero, b0 @ a), -1)
         psi, psid = tc.velocity_from_qdot(model, q, torch.cat((zero, b1 @ a), -1),
@@ -379,7 +380,8 @@ class Grid:
 
     def __init__(self, t: Tensor, joint1: BSplineTrajectory, shape: BSplineTrajectory):
         self.t = t
-        B = [bspline_basis(t, N_BASIS, DEGREE, 0.0, SPACING, r) for r in range(3)]
+        B = [bspline_basis(t, N_BASIS, degree=DEGREE, t0=0.0, spacing=SPACING, derivative=r)
+             for r in range(3)]
         self.B = B
         self.BZ1 = [b @ joint1.null_basis for b in B]  # d q_1^(r) / d z_1, (T, n1)
         self.BZs = [b @ shape.null_basis for b in B]  # d q_s^(r) / d z_s, (T, ns)
@@ -400,10 +402,10 @@ class ArmProblem:
         self.model, self.joint1, self.shape, self.s = model, joint1, shape, s
         self.idyn = InverseDynamics(model, gravity=None, coords="q",
                                     analytical_grad=analytical_grad)
-        self.pairs = nonadjacent_pairs(6, 2)
+        self.pairs = nonadjacent_pairs(6, min_gap=2)
         self.n1, self.ns = joint1.z.numel(), shape.z.numel()
         tw = torch.tensor([tw for tw, _ in WAYPOINTS[1:]], dtype=DTYPE)
-        self.Bw = bspline_basis(tw, N_BASIS, DEGREE, 0.0, SPACING)
+        self.Bw = bspline_basis(tw, N_BASIS, degree=DEGREE, t0=0.0, spacing=SPACING)
         self.BwZ1 = self.Bw @ joint1.null_basis
         self.targets = torch.tensor([p for _, p in WAYPOINTS[1:]], dtype=DTYPE)
         self.weight = s.polish_weight[0]
@@ -629,7 +631,7 @@ def evaluate(model: tc.Model, t: Tensor, q: Tensor, qd: Tensor, qdd: Tensor) -> 
     wp_err = (pts[wp_index, -1] - targets).norm(dim=-1)
     per_joint = tau.abs().amax(0).reshape(5, 3).amax(-1)
     ratio = per_joint / torch.tensor(TAU_LIMITS, dtype=DTYPE)
-    pairs = nonadjacent_pairs(6, 2)
+    pairs = nonadjacent_pairs(6, min_gap=2)
     d = distances(pts, pairs)
     k_min = int(d.min(-1).values.argmin())
     met = dict(waypoints=bool((wp_err < WAYPOINT_TOL).all()),

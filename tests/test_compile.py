@@ -146,7 +146,7 @@ def test_penalties_with_tensor_operands_compile_to_one_graph():
     target = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
     lo, hi = torch.full((3,), -0.5, dtype=torch.float64), torch.full((3,), 0.5, dtype=torch.float64)
     pairs = costs.nonadjacent_pairs(4)
-    for fn in (lambda x: costs.waypoint_penalty(x, target, torch.tensor(2.0, dtype=x.dtype)),
+    for fn in (lambda x: costs.waypoint_penalty(x, target, weight=torch.tensor(2.0, dtype=x.dtype)),
                lambda x: costs.limit_penalty(x, lo, hi),
                lambda x: costs.min_distance_penalty(x, pairs, 0.1)):
         torch._dynamo.reset()

@@ -32,9 +32,9 @@ def test_waypoint_hand_values():
     p = _t([[1.0, 2.0, 3.0], [0.0, 0.0, 1.0]])
     target = _t([0.0, 0.0, 0.0])
     # 2 * (1 + 4 + 9) = 28 and 2 * 1 = 2
-    assert torch.equal(waypoint_penalty(p, target, 2.0, reduction="none"), _t([28.0, 2.0]))
-    assert waypoint_penalty(p, target, 2.0).item() == 30.0
-    per_point = waypoint_penalty(p, target, _t([1.0, 0.5]), reduction="none")
+    assert torch.equal(waypoint_penalty(p, target, weight=2.0, reduction="none"), _t([28.0, 2.0]))
+    assert waypoint_penalty(p, target, weight=2.0).item() == 30.0
+    per_point = waypoint_penalty(p, target, weight=_t([1.0, 0.5]), reduction="none")
     assert torch.equal(per_point, _t([14.0, 0.5]))
     assert waypoint_penalty(p, p.clone()).item() == 0.0
 
@@ -42,8 +42,8 @@ def test_waypoint_hand_values():
 def test_waypoint_gradcheck():
     p = torch.randn(2, 4, 3, generator=_gen(1), dtype=F64, requires_grad=True)
     target = torch.randn(4, 3, generator=_gen(2), dtype=F64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a, b: waypoint_penalty(a, b, 0.7), (p, target))
-    grad = torch.autograd.grad(waypoint_penalty(p, target, 0.7), p)[0]
+    assert torch.autograd.gradcheck(lambda a, b: waypoint_penalty(a, b, weight=0.7), (p, target))
+    grad = torch.autograd.grad(waypoint_penalty(p, target, weight=0.7), p)[0]
     torch.testing.assert_close(grad, 1.4 * (p - target), rtol=1e-14, atol=1e-14)
 
 
@@ -75,8 +75,8 @@ def test_limit_gradcheck():
     # values well away from the bounds and on both sides of them (squared hinge is C^1)
     x = _t([-2.3, -0.4, 0.2, 1.7, 2.9]).requires_grad_(True)
     lo = _t([-1.0, -1.0, -1.0, 0.0, 0.0]).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda a, b: limit_penalty(a, b, 1.5, 3.0), (x, lo))
-    grad = torch.autograd.grad(limit_penalty(x, lo, 1.5, 3.0), x)[0]
+    assert torch.autograd.gradcheck(lambda a, b: limit_penalty(a, b, 1.5, weight=3.0), (x, lo))
+    grad = torch.autograd.grad(limit_penalty(x, lo, 1.5, weight=3.0), x)[0]
     expect = 3.0 * 2 * (torch.relu(x - 1.5) - torch.relu(lo - x))
     torch.testing.assert_close(grad, expect, rtol=1e-14, atol=1e-14)
 
@@ -125,7 +125,7 @@ def test_nonadjacent_pairs():
     assert nonadjacent_pairs(5, min_gap=1).shape == (10, 2)
     assert nonadjacent_pairs(2).shape == (0, 2)
     with pytest.raises(ValueError, match="min_gap must be an int >= 1"):
-        nonadjacent_pairs(5, 0)
+        nonadjacent_pairs(5, min_gap=0)
     with pytest.raises(TypeError, match="n_points must be an int"):
         nonadjacent_pairs(5.0)
 
@@ -134,15 +134,16 @@ def test_nonadjacent_pairs():
 def test_float32():
     p = torch.randn(4, 3, generator=_gen(4), dtype=torch.float32, requires_grad=True)
     for value in (
-        waypoint_penalty(p, torch.zeros(3), 2.0),
+        waypoint_penalty(p, torch.zeros(3), weight=2.0),
         limit_penalty(p, -0.5, 0.5),
-        min_distance_penalty(p, nonadjacent_pairs(4, 1), 5.0),
+        min_distance_penalty(p, nonadjacent_pairs(4, min_gap=1), 5.0),
         max_violation(p, -0.5, 0.5),
     ):
         assert value.dtype == torch.float32 and value.shape == ()
-    ref = min_distance_penalty(p.double(), nonadjacent_pairs(4, 1), 5.0)
+    ref = min_distance_penalty(p.double(), nonadjacent_pairs(4, min_gap=1), 5.0)
     torch.testing.assert_close(
-        min_distance_penalty(p, nonadjacent_pairs(4, 1), 5.0).double(), ref, rtol=1e-5, atol=1e-5
+        min_distance_penalty(p, nonadjacent_pairs(4, min_gap=1), 5.0).double(), ref, rtol=1e-5,
+        atol=1e-5
     )
 
 
@@ -192,12 +193,13 @@ def test_inputs_not_mutated():
             r"target must broadcast to shape \(4, 3\), got shape \(2,\)",
         ),
         (
-            lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3), -1.0),
+            lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3), weight=-1.0),
             ValueError,
             "weight must be finite and >= 0",
         ),
         (
-            lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3), _t([1.0, 2.0])),
+            lambda: waypoint_penalty(torch.zeros(4, 3, dtype=F64), torch.zeros(3),
+                                     weight=_t([1.0, 2.0])),
             ValueError,
             r"weight must broadcast to shape \(4,\), got shape \(2,\)",
         ),
@@ -292,7 +294,8 @@ def test_check_finite_covers_every_penalty_input():
 def test_nonadjacent_pairs_takes_numpy_integers():
     import numpy as np
 
-    assert torch.equal(nonadjacent_pairs(np.int64(5), np.int32(2)), nonadjacent_pairs(5, 2))
+    assert torch.equal(nonadjacent_pairs(np.int64(5), min_gap=np.int32(2)),
+                       nonadjacent_pairs(5, min_gap=2))
     with pytest.raises(TypeError, match="n_points must be an int"):
         nonadjacent_pairs(np.float64(5.0))
 
@@ -300,7 +303,7 @@ def test_nonadjacent_pairs_takes_numpy_integers():
 @pytest.mark.parametrize("call", [
     lambda w: min_distance_penalty(torch.zeros(3, 3, dtype=F64), [[0, 1]], 0.5, weight=w),
     lambda w: limit_penalty(torch.zeros(3, dtype=F64), -1.0, 1.0, weight=w),
-    lambda w: waypoint_penalty(torch.zeros(2, 3, dtype=F64), torch.zeros(3, dtype=F64), w),
+    lambda w: waypoint_penalty(torch.zeros(2, 3, dtype=F64), torch.zeros(3, dtype=F64), weight=w),
 ], ids=["min_distance", "limit", "waypoint"])
 @pytest.mark.parametrize("weight", [-1.0, "tensor"])
 def test_negative_weights_are_refused_by_every_penalty(call, weight):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 import math
@@ -291,32 +292,52 @@ def test_bad_inputs_raise_clear_errors():
 
 OPTIONS = {"gravity", "f_ext", "coords", "rows", "links", "chunk_size", "tol", "generator",
            "n_samples", "return_wrenches", "analytical_grad", "centred", "inclusive",
-           "learnable"}
+           "learnable", "floating_base", "mimic", "check_inertia", "weight", "reduction",
+           "min_gap", "device", "degree", "t0", "spacing", "derivative"}
 
 
 def _public_callables() -> dict:
-    """The functions and module constructors of ``tc.__all__`` and of the public modules'
-    ``__all__``, by qualified name, except the input checkers (``check_loads(model,
-    gravity, f_ext, batch)`` checks its data)."""
+    """The functions, class constructors and alternative constructors (classmethods such
+    as ``Model.from_urdf``) of ``tc.__all__`` and of the public modules' ``__all__``, by
+    qualified name, except the input checkers (``check_loads(model, gravity, f_ext,
+    batch)`` checks its data), ``compile_options(device)`` and the dataclasses (URDFTree's
+    ``links`` are its data)."""
     found = {}
     for module in [tc] + [importlib.import_module(f"torchcmtm.{m.name}")
                           for m in pkgutil.iter_modules(tc.__path__) if m.name[0] != "_"]:
         for name in getattr(module, "__all__", ()):
             f = getattr(module, name)
-            if inspect.isclass(f) and issubclass(f, torch.nn.Module):
+            if name == "compile_options":             # its device is what it is about
+                continue
+            if inspect.isclass(f) and dataclasses.is_dataclass(f):   # records of data
+                continue
+            if inspect.isclass(f) and f.__module__.startswith("torchcmtm"):
                 found[f"{f.__module__}.{name}"] = f.__init__
+                for attr, raw in vars(f).items():
+                    if isinstance(raw, classmethod) and attr[0] != "_":
+                        found[f"{f.__module__}.{name}.{attr}"] = getattr(f, attr)
             elif inspect.isfunction(f) and not name.startswith("check_"):
                 found[f"{f.__module__}.{name}"] = f
     return found
 
 
+def test_the_signature_check_sees_the_loaders_and_the_costs():
+    names = set(_public_callables())
+    assert {"torchcmtm.model.Model.from_urdf", "torchcmtm.model.Model.from_pinocchio",
+            "torchcmtm.model.ModelBuilder", "torchcmtm.urdf.read_urdf",
+            "torchcmtm.costs.limit_penalty", "torchcmtm.trajectory.bspline_basis",
+            "torchcmtm.layers.InverseDynamics"} <= names
+
+
 @pytest.mark.parametrize("name", sorted(_public_callables()))
 def test_options_after_the_state_are_keyword_only(name):
-    """Loads and options (gravity, f_ext, coords, rows, centred, learnable, ...) are
-    keyword-only in every public function and module constructor, so that a gravity
-    vector or an f_ext given in another function's positional order is refused instead of
-    read as another option.  (frame_jacobian's ``reference`` is not among them: it may be
-    positional, as in Pinocchio's getFrameJacobian.)"""
+    """Loads and options (gravity, f_ext, coords, rows, centred, learnable, a loader's
+    floating_base and check_inertia, a penalty's weight and reduction, a B-spline basis'
+    degree, t0, spacing and derivative, ...) are keyword-only in every public function,
+    constructor and loader, so that a gravity vector or an f_ext given in another
+    function's positional order is refused instead of read as another option.
+    (frame_jacobian's ``reference`` is not among them: it may be positional, as in
+    Pinocchio's getFrameJacobian.)"""
     params = inspect.signature(_public_callables()[name]).parameters.values()
     positional = [p.name for p in params if p.name in OPTIONS
                   and p.kind is not inspect.Parameter.KEYWORD_ONLY]

@@ -25,6 +25,7 @@ from torchcmtm import (
     classical_acceleration,
     classical_acceleration_jacobian,
     composite_blocks,
+    coordinate_jet,
     forward_kinematics,
     frame_jacobian,
     frame_motion,
@@ -292,17 +293,21 @@ def test_q_coordinate_jacobians_equal_jacfwd(name, family):
         assert rb.rel_err(tan.dq, got.dq) > 1e-3
 
 
-@pytest.mark.parametrize(("gap", "tol"), [(1e-3, 2e-10), (1e-4, 2e-8)], ids=["1e-3", "1e-4"])
-def test_q_coordinate_functions_near_angle_two_pi(gap, tol):
+@pytest.mark.parametrize(("gap", "tol", "rate_tol"), [(1e-3, 2e-10, 4e-12), (1e-4, 2e-8, 4e-11)],
+                         ids=["1e-3", "1e-4"])
+def test_q_coordinate_functions_near_angle_two_pi(gap, tol, rate_tol):
     """At rotation angle 2 pi - gap, where J_r becomes singular, the functions take
     ``(q, psi, psidot)`` and recover qdot from psi: digits are lost, as README states
-    (measured here: 3.1e-11 and 1.9e-9 in dq), within these bounds; the layers, given qdot, stay at
-    rounding (test_layers.py)."""
+    (measured here: qdot 4.0e-13 and 3.3e-12, qddot 6.3e-10 and 3.7e-8, dq 3.1e-11 and
+    1.9e-9), within these bounds; the layers, given qdot, stay at rounding
+    (test_layers.py)."""
     _, _, model = rb.tree("serial_spherical", seed=62)
     q, qdot, qddot = rb.random_state(model, 63)
     r = q.view(-1, 3)
     q = ((2 * torch.pi - gap) * r / torch.linalg.norm(r, dim=-1, keepdim=True)).flatten()
     qd, qdd = body_rates(model, q, qdot, qddot)
+    jet = coordinate_jet(model, q, qd, qdd)
+    assert rb.rel_err(jet.qdot, qdot) < rate_tol and rb.rel_err(jet.qddot, qddot) < 3e3 * rate_tol
     ref = q_reference(model, family_function(model, "torque", q, GRAVITY, None), q, qdot, qddot)
     got = torque_jacobian(model, q, qd, qdd, gravity=GRAVITY, coords="q")
     errs = [rb.rel_err(a, b) for a, b in zip(got, ref)]

@@ -316,6 +316,19 @@ def test_float32_smoke():
         close(a, b, 1e-4)                                             # measured <= 2.1e-5
 
 
+def test_float32_forward_dynamics_of_ill_conditioned_states():
+    """README's figure: over 64 random states of talos_reduced (cond(M) up to 9.5e4), the
+    float32 accelerations are within 3.0e-5 of float64 per state (median 4.4e-6), far
+    below the cond(M) * eps bound (5.7e-3)."""
+    model = rb.torch_model("talos_reduced")
+    q, qd, tau = rb.random_state(model, 21, batch=(64,))
+    ref = forward_dynamics(model, q, qd, tau)
+    out = forward_dynamics(model.to(torch.float32), q.float(), qd.float(), tau.float())
+    err = (out.double() - ref).norm(dim=-1) / ref.norm(dim=-1)
+    assert torch.linalg.cond(mass_matrix(model, q)).max() > 5e4          # the hard cases
+    assert err.max() <= 2e-4 and err.median() <= 2e-5
+
+
 def test_argument_errors():
     model = rb.torch_model("panda")
     q, qd, tau = rb.random_state(model, 14)

@@ -49,26 +49,26 @@ def _cox_de_boor(t: float, knots: list[float], i: int, p: int, r: int, last: int
 
 # --------------------------------------------------------------------------- basis functions
 def test_paper_setting_spans_two_seconds():
-    assert bspline_support(24, 4, 0.0, 0.1) == (0.0, 2.0)
+    assert bspline_support(24, degree=4, t0=0.0, spacing=0.1) == (0.0, 2.0)
     t = torch.linspace(0.0, 2.0, 201, dtype=F64)
-    b = bspline_basis(t, 24, 4, 0.0, 0.1)
+    b = bspline_basis(t, 24, degree=4, t0=0.0, spacing=0.1)
     assert b.shape == (201, 24)
     torch.testing.assert_close(b.sum(1), torch.ones(201, dtype=F64), rtol=0, atol=1e-14)
     with pytest.raises(ValueError, match=r"t must lie in the supported interval \[0.0, 2.0\]"):
-        bspline_basis(torch.tensor([2.0 + 1e-6], dtype=F64), 24, 4, 0.0, 0.1)
+        bspline_basis(torch.tensor([2.0 + 1e-6], dtype=F64), 24, degree=4, t0=0.0, spacing=0.1)
 
 
 @pytest.mark.parametrize("degree", (1, 2, 3, 4, 5))
 def test_partition_of_unity_and_support(degree):
     n, t0, h = degree + 6, -0.3, 0.37
-    _, t_end = bspline_support(n, degree, t0, h)
+    _, t_end = bspline_support(n, degree=degree, t0=t0, spacing=h)
     t = torch.cat([torch.tensor([t0, t_end], dtype=F64), _interior_times(6, t0, h)])
-    b = bspline_basis(t, n, degree, t0, h)
+    b = bspline_basis(t, n, degree=degree, t0=t0, spacing=h)
     torch.testing.assert_close(b.sum(1), torch.ones(len(t), dtype=F64), rtol=0, atol=1e-14)
     assert (b >= -1e-15).all()
     assert ((b.abs() > 0).sum(1) <= degree + 1).all()
     for r in (1, 2, 3):  # derivatives of a partition of unity vanish
-        d = bspline_basis(t, n, degree, t0, h, derivative=r)
+        d = bspline_basis(t, n, degree=degree, t0=t0, spacing=h, derivative=r)
         torch.testing.assert_close(d.sum(1), torch.zeros(len(t), dtype=F64), rtol=0, atol=1e-9)
 
 
@@ -79,7 +79,7 @@ def test_matches_cox_de_boor_including_knots(degree):
     last = n - 1
     t = torch.cat([torch.arange(n - degree + 1, dtype=F64) * h, _interior_times(n - degree, t0, h)])
     for r in range(4):
-        got = bspline_basis(t, n, degree, t0, h, derivative=r)
+        got = bspline_basis(t, n, degree=degree, t0=t0, spacing=h, derivative=r)
         ref = torch.tensor(
             [[_cox_de_boor(float(tk), knots, i, degree, r, last) for i in range(n)] for tk in t],
             dtype=F64,
@@ -93,10 +93,10 @@ def test_derivatives_vs_central_differences(degree):
     t = _interior_times(n - degree, t0, h)
     eps = 1e-6
     for r in (1, 2, 3):
-        lo = bspline_basis(t - eps, n, degree, t0, h, derivative=r - 1)
-        hi = bspline_basis(t + eps, n, degree, t0, h, derivative=r - 1)
+        lo = bspline_basis(t - eps, n, degree=degree, t0=t0, spacing=h, derivative=r - 1)
+        hi = bspline_basis(t + eps, n, degree=degree, t0=t0, spacing=h, derivative=r - 1)
         fd = (hi - lo) / (2 * eps)
-        got = bspline_basis(t, n, degree, t0, h, derivative=r)
+        got = bspline_basis(t, n, degree=degree, t0=t0, spacing=h, derivative=r)
         # tolerance 1e-7 relative to the natural scale spacing**-r of the r-th derivative
         torch.testing.assert_close(got, fd, rtol=0, atol=1e-7 * h**-r)
 
@@ -104,11 +104,11 @@ def test_derivatives_vs_central_differences(degree):
 @pytest.mark.parametrize("degree", DEGREES)
 def test_derivatives_vs_autograd(degree):
     n, t0, h = 10, 0.0, 0.1
-    _, t_end = bspline_support(n, degree, t0, h)
+    _, t_end = bspline_support(n, degree=degree, t0=t0, spacing=h)
     t = torch.cat([torch.tensor([t0, t_end], dtype=F64), _interior_times(n - degree, t0, h, 2)])
 
     def basis(r):
-        return lambda tt: bspline_basis(tt, n, degree, t0, h, derivative=r)
+        return lambda tt: bspline_basis(tt, n, degree=degree, t0=t0, spacing=h, derivative=r)
 
     # jacfwd of the value basis: each row depends only on its own time -> take the diagonal
     jac = torch.func.jacfwd(basis(0))(t)  # (T, n, T)
@@ -116,7 +116,7 @@ def test_derivatives_vs_autograd(degree):
     torch.testing.assert_close(d1, basis(1)(t), rtol=0, atol=1e-12 * h**-1)
     # reverse mode with create_graph, up to the third derivative
     tt = t.clone().requires_grad_(True)
-    cur = bspline_basis(tt, n, degree, t0, h)
+    cur = bspline_basis(tt, n, degree=degree, t0=t0, spacing=h)
     for r in (1, 2, 3):
         if cur.requires_grad:
             cols = [
@@ -130,7 +130,8 @@ def test_derivatives_vs_autograd(degree):
 
 def test_derivative_above_degree_is_zero():
     t = torch.linspace(0.0, 0.4, 5, dtype=F64)
-    assert torch.equal(bspline_basis(t, 5, 1, 0.0, 0.1, derivative=2), torch.zeros(5, 5, dtype=F64))
+    assert torch.equal(bspline_basis(t, 5, degree=1, t0=0.0, spacing=0.1, derivative=2),
+                       torch.zeros(5, 5, dtype=F64))
 
 
 def test_float32_basis_and_list_input():
@@ -193,7 +194,8 @@ def _check_constraints(traj: BSplineTrajectory, constraints, atol: float = 1e-12
     a = traj.control_points.detach()
     for t_c, order, value in constraints:
         row = bspline_basis(
-            torch.tensor([t_c], dtype=F64), traj.n_basis, traj.degree, traj.t0, traj.spacing, order
+            torch.tensor([t_c], dtype=F64), traj.n_basis, degree=traj.degree, t0=traj.t0,
+            spacing=traj.spacing, derivative=order
         )
         got = (row @ a.double())[..., 0, :]
         want = torch.as_tensor(value, dtype=F64).expand(traj.dim)
@@ -245,7 +247,7 @@ def test_module_derivatives_vs_autograd(degree):
 @pytest.mark.parametrize("degree", DEGREES)
 def test_constraints_exact_after_updates_and_optimisation(degree):
     n, dim = 14, 4
-    t_end = bspline_support(n, degree, 0.0, 0.1)[1]
+    t_end = bspline_support(n, degree=degree, t0=0.0, spacing=0.1)[1]
     cons = _random_constraints(dim, t_end)
     traj = BSplineTrajectory(n, dim, spacing=0.1, degree=degree, batch_shape=(3,), constraints=cons)
     assert traj.n_free == n - len(cons)
@@ -337,7 +339,7 @@ def test_fit_recovers_a_spline_with_nonzero_constraint_values():
                                rtol=0, atol=1e-10)
     a = fitted.control_points.detach()
     for t_c, order, value in cons:
-        row = bspline_basis([t_c], 10, 4, 0.0, 0.1, derivative=order)
+        row = bspline_basis([t_c], 10, degree=4, t0=0.0, spacing=0.1, derivative=order)
         want = torch.as_tensor(value, dtype=F64).expand(2)
         torch.testing.assert_close((row @ a)[0], want, rtol=0, atol=1e-10)
 
@@ -435,7 +437,8 @@ def test_basis_cache_follows_tensor_identity_and_version():
     t.mul_(0.5)  # in-place change bumps the version counter -> recomputed
     second = traj.basis_matrices(t)
     assert second[0] is not first[0]
-    torch.testing.assert_close(second[0], bspline_basis(t, 8, 3, 0.0, 0.1), rtol=0, atol=0)
+    torch.testing.assert_close(second[0], bspline_basis(t, 8, degree=3, t0=0.0, spacing=0.1),
+                               rtol=0, atol=0)
     t_grad = t.clone().requires_grad_(True)  # times with grad are never cached
     q = traj(t_grad)[0]
     assert torch.autograd.grad(q.sum(), t_grad)[0].shape == (6,)
@@ -493,9 +496,9 @@ def test_knot_layout():
     """Basis i is supported on [t0 + (i - p) h, t0 + (i + 1) h] and peaks at its centre."""
     n, p, h = 12, 4, 0.1
     centres = torch.tensor([(i - p / 2 + 0.5) * h for i in range(p, n - p)], dtype=F64)
-    b = bspline_basis(centres, n, p, 0.0, h)
+    b = bspline_basis(centres, n, degree=p, t0=0.0, spacing=h)
     assert torch.equal(b.argmax(1), torch.arange(p, n - p))
-    inside = bspline_basis(torch.tensor([0.25 * h], dtype=F64), n, p, 0.0, h)[0]
+    inside = bspline_basis(torch.tensor([0.25 * h], dtype=F64), n, degree=p, t0=0.0, spacing=h)[0]
     assert torch.equal(inside > 0, torch.arange(n) <= p)
 
 
@@ -572,14 +575,14 @@ def test_float32_times_at_the_interval_end_on_a_float64_trajectory():
 def test_interval_end_far_from_zero_is_accepted(t0, spacing, n_basis):
     """Far from 0 the end time carries the rounding of its own magnitude (4.8e-7 segments past
     the end at t0 = 1.7e9): accepted, and evaluated there; a clear outlier is still refused."""
-    _, t_end = bspline_support(n_basis, 4, t0, spacing)
-    b = bspline_basis([t_end], n_basis, 4, t0, spacing)
+    _, t_end = bspline_support(n_basis, degree=4, t0=t0, spacing=spacing)
+    b = bspline_basis([t_end], n_basis, degree=4, t0=t0, spacing=spacing)
     assert abs(float(b.sum()) - 1.0) < 1e-12 and float(b.min()) >= 0.0
     traj = BSplineTrajectory.with_rest_ends(n_basis, 2, t0=t0, spacing=spacing)
     q, _, _ = traj(torch.linspace(t0, t_end, 7, dtype=F64))
     assert q.shape == (7, 2)
     with pytest.raises(ValueError, match="supported interval"):
-        bspline_basis([t_end + 0.01 * spacing], n_basis, 4, t0, spacing)
+        bspline_basis([t_end + 0.01 * spacing], n_basis, degree=4, t0=t0, spacing=spacing)
 
 
 def test_float32_times_fit_and_keep_their_time_derivative():
@@ -624,8 +627,9 @@ def test_coarse_time_dtypes_do_not_extrapolate_whole_segments():
     segments out) is refused, where 64 float16 ulps of 20 segments would have allowed 1.25."""
     t = torch.tensor([2.113], dtype=torch.float16)
     with pytest.raises(ValueError, match="supported interval"):
-        bspline_basis(t, 24, 4, 0.0, 0.1)
-    ok = bspline_basis(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float16), 24, 4, 0.0, 0.1)
+        bspline_basis(t, 24, degree=4, t0=0.0, spacing=0.1)
+    ok = bspline_basis(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float16), 24, degree=4,
+                       t0=0.0, spacing=0.1)
     assert torch.allclose(ok.sum(-1).double(), torch.ones(3, dtype=F64), atol=1e-2)
 
 

@@ -56,7 +56,7 @@ def cmtm_inv(X: CMTM) -> CMTM:
     return CMTM(Rt, p, -A_vec(X.R, X.p, X.v), -A_vec(X.R, X.p, X.vd))
 
 
-def cmtm_identity(batch_shape=(), dtype=None, device=None) -> CMTM:
+def cmtm_identity(batch_shape=(), *, dtype=None, device=None) -> CMTM:
     """``X(E, 0, 0)`` with the given batch shape."""
     eye = torch.eye(3, dtype=dtype, device=device).expand(*batch_shape, 3, 3)
     z3 = torch.zeros(*batch_shape, 3, dtype=dtype, device=device)

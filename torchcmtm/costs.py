@@ -106,7 +106,7 @@ def _reduce(values: Tensor, reduction: str) -> Tensor:
 
 
 def waypoint_penalty(
-    p: Tensor, target: Tensor, weight: Weight = 1.0, reduction: str = "sum"
+    p: Tensor, target: Tensor, *, weight: Weight = 1.0, reduction: str = "sum"
 ) -> Tensor:
     """Squared distance to a target: ``weight * ||p - target||^2`` over the last dimension.
 
@@ -154,6 +154,7 @@ def limit_penalty(
     x: Tensor,
     lower: Bound = None,
     upper: Bound = None,
+    *,
     weight: Weight = 1.0,
     reduction: str = "sum",
 ) -> Tensor:
@@ -245,6 +246,7 @@ def min_distance_penalty(
     points: Tensor,
     pairs: Pairs,
     d_min: Weight,
+    *,
     weight: Weight = 1.0,
     reduction: str = "sum",
 ) -> Tensor:
@@ -270,7 +272,7 @@ def min_distance_penalty(
 
 
 def nonadjacent_pairs(
-    n_points: int, min_gap: int = 2, device: torch.device | str | None = None
+    n_points: int, *, min_gap: int = 2, device: torch.device | str | None = None
 ) -> Tensor:
     """All index pairs ``(k, l)`` with ``l - k >= min_gap``, shape ``(n_pairs, 2)`` int64.
 

@@ -543,8 +543,8 @@ def _jet_groups(model: Model, q: Tensor, qd: Tensor, qdd: Tensor, qdot: Tensor |
 
     ``qdot`` (*B, nv), when the state came from known rates (``psi = J qdot``), is used
     instead of ``J^{-1} psi``: near rotation angle 2 pi, where ``J_r`` becomes singular,
-    recovering it from psi loses digits (about 3e-12 relative at 1e-3 from 2 pi, 3e-11 at
-    1e-4, and more in what is built on it), and only ``qddot`` is recovered.
+    recovering it from psi loses digits (about 4e-13 relative at 1e-3 from 2 pi, 3e-12 at
+    1e-4, and more in what is built on it: qddot 6e-10 and 4e-8), and only ``qddot`` is recovered.
     """
     extra = () if qdot is None else (qdot.shape[:-1],)
     batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1], qdd.shape[:-1], *extra)

@@ -578,7 +578,7 @@ class Model:
     # --- loaders ------------------------------------------------------------------------
 
     @classmethod
-    def from_urdf(cls, source: str | os.PathLike, floating_base: bool = False,
+    def from_urdf(cls, source: str | os.PathLike, *, floating_base: bool = False,
                   mimic: str = "independent", check_inertia: bool = True) -> Model:
         """Load a URDF file path or XML string (float64).
 
@@ -621,7 +621,7 @@ class Model:
         return b.build()
 
     @classmethod
-    def from_pinocchio(cls, pin_model, check_inertia: bool = True) -> Model:
+    def from_pinocchio(cls, pin_model, *, check_inertia: bool = True) -> Model:
         """Convert a ``pinocchio.Model`` (float64).
 
         Supported joints: revolute about X/Y/Z, unaligned and unbounded (continuous)
@@ -836,7 +836,7 @@ class ModelBuilder:
     joints, the only ones that use it.
     """
 
-    def __init__(self, name: str = "robot", check_inertia: bool = True):
+    def __init__(self, name: str = "robot", *, check_inertia: bool = True):
         _check_str("ModelBuilder", "name", name)
         _check_bool("ModelBuilder", "check_inertia", check_inertia)
         self.name = name

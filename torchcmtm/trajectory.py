@@ -55,7 +55,7 @@ def _check_layout(n_basis: int, degree: int, t0: float, spacing: float) -> None:
 
 
 def bspline_support(
-    n_basis: int, degree: int = 4, t0: float = 0.0, spacing: float = 0.1
+    n_basis: int, *, degree: int = 4, t0: float = 0.0, spacing: float = 0.1
 ) -> tuple[float, float]:
     """Supported interval ``(t0, t0 + (n_basis - degree) * spacing)`` of the uniform bases.
 
@@ -167,6 +167,7 @@ def _basis(t: Tensor, n_basis: int, degree: int, t0: float, spacing: float, deri
 def bspline_basis(
     t: ArrayLike,
     n_basis: int,
+    *,
     degree: int = 4,
     t0: float = 0.0,
     spacing: float = 0.1,
@@ -323,7 +324,7 @@ class BSplineTrajectory(nn.Module):
         Extra ``constraints`` in ``kwargs`` are appended; other keyword arguments are passed to
         the constructor.
         """
-        _t0, t_end = bspline_support(n_basis, degree, t0, spacing)
+        _t0, t_end = bspline_support(n_basis, degree=degree, t0=t0, spacing=spacing)
         rest = [(tc, order, 0.0) for tc in (_t0, t_end) for order in (1, 2)]
         extra = _check_sequence("constraints", kwargs.pop("constraints", ()))
         return cls(n_basis, dim, t0=t0, spacing=spacing, degree=degree,

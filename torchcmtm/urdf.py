@@ -80,7 +80,7 @@ class URDFTree:
 
 
 def read_urdf(
-    source: str | os.PathLike, mimic: str = "independent", check_inertia: bool = True
+    source: str | os.PathLike, *, mimic: str = "independent", check_inertia: bool = True
 ) -> URDFTree:
     """Read and validate a URDF given as a file path or as an XML string.
 
