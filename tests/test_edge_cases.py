@@ -266,7 +266,8 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(TypeError, match="is on meta"):
         tc.inverse_dynamics(model, q.to("meta"), qd, qdd)
     with pytest.raises(ValueError,
-                       match=rf"f_ext must be a tensor of shape \(\*B, {model.n_links}, 6\)"):
+                       match=rf"f_ext must be a tensor of shape \(\*B, n_links, 6\) = "
+                             rf"\(\*B, {model.n_links}, 6\)"):
         tc.inverse_dynamics(model, q, qd, qdd, f_ext=torch.zeros(model.n_links, 3,
                                                                  dtype=torch_f64))
     with pytest.raises(ValueError, match="gravity must have shape"):

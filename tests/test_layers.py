@@ -475,8 +475,16 @@ def test_state_dict_of_another_structure_is_refused():
     renamed = InverseDynamics(TREE.replace()).state_dict()
     renamed["robot.structure"] = renamed["robot.structure"].clone()
     renamed["robot.structure"][-1] += 1                        # as another digest of names
-    with pytest.raises(ValueError, match="another layout: names: differ"):
+    with pytest.raises(ValueError, match="another layout: the joint, link or frame names"):
         tree.load_state_dict(renamed)
+    # one URDF through both loaders: the same joints and links, other frames
+    with pytest.warns(UserWarning, match="massless: world"):
+        ur5 = tc.Model.from_urdf(str(rb.urdf_path("ur5")))
+    urdf = tc.ModelModule(ur5, learnable=("mass",))
+    pin = tc.ModelModule(rb.torch_model("ur5"), learnable=("mass",))
+    assert urdf.model().joint_names == pin.model().joint_names
+    with pytest.raises(ValueError, match="from_urdf and Model.from_pinocchio give one URDF"):
+        pin.load_state_dict(urdf.state_dict())
 
 
 def test_inputs_and_model_not_mutated():

@@ -758,10 +758,24 @@ def test_model_to_accepts_device_strings_and_objects():
     assert model.to(torch.float32, "cpu").dtype == torch.float32
 
 
+def test_model_to_takes_a_device_or_dtype_positionally_as_tensor_to():
+    """model.to("cpu") read the device as a dtype and was refused."""
+    model = rb.torch_model("ur5")
+    for m in (model.to("meta"), model.to(torch.device("meta")), model.to("meta", torch.float32),
+              model.to(torch.float32, "meta"), model.to(torch.float32, device="meta")):
+        assert m.device == torch.device("meta") and m.mass.device.type == "meta"
+    assert model.to("meta", torch.float32).dtype == torch.float32
+    for args, kwargs in (((torch.float32, torch.float64), {}), (("cpu", "meta"), {}),
+                         (("cpu",), dict(device="meta")),
+                         ((torch.float32,), dict(dtype=torch.float64))):
+        with pytest.raises(TypeError, match="one dtype and one device at most"):
+            model.to(*args, **kwargs)
+
+
 @pytest.mark.parametrize("source", [None, 123, ["a.urdf"]], ids=["none", "int", "list"])
 def test_from_urdf_source_type(source):
     with pytest.raises(TypeError, match="source must be a URDF file path .*or a URDF XML "
-                                        f"string, got {type(source).__name__}"):
+                                        f"document .*, got {type(source).__name__}"):
         Model.from_urdf(source)
 
 

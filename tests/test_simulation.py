@@ -621,7 +621,8 @@ def test_rollout_wrench_callable_errors_name_it():
     model, q0, qd0 = _pendulum_state((2,))
     L = model.n_links
     with pytest.raises(ValueError, match=r"f_ext\(k, q, qd\) must be a tensor of shape "
-                                         rf"\(\*B, {L}, 6\), got \({L + 1}, 6\)"):
+                                         rf"\(\*B, n_links, 6\) = \(\*B, {L}, 6\), "
+                                         rf"got \({L + 1}, 6\)"):
         rollout(model, q0, qd0, _zero_torque, 1e-2, n_steps=2,
                 f_ext=lambda k, q, qd: torch.zeros(L + 1, 6, dtype=F64))
     with pytest.raises(ValueError, match=r"f_ext\(k, q, qd\) has batch shape \(3,\), which "

@@ -557,6 +557,18 @@ def test_basis_cache_follows_requires_grad_and_inference_mode():
     assert traj.z.grad is not None
 
 
+def test_times_made_under_inference_mode():
+    """Times made inside torch.inference_mode (a tensor, or a list converted there) have
+    no version counter, which the basis cache keys on: they are evaluated uncached."""
+    traj = BSplineTrajectory(10, 2, init=torch.randn(10, 2, dtype=torch.float64))
+    want = traj(torch.linspace(0.0, 0.6, 5, dtype=torch.float64))
+    with torch.inference_mode():
+        got = traj(torch.linspace(0.0, 0.6, 5, dtype=torch.float64))   # raised before
+        again = traj.basis_matrices([0.0, 0.15, 0.3, 0.45, 0.6])
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    assert torch.allclose(again[0] @ traj.control_points.detach(), want[0], rtol=0, atol=1e-14)
+
+
 def test_float32_times_at_the_interval_end_on_a_float64_trajectory():
     """0.6 in float32 is 0.6000000238, beyond the float64 end 0.6 by less than float32's
     rounding: accepted (as bspline_basis accepts it), and equal to the float64 time's result."""

@@ -14,6 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from torchcmtm import Model
 from torchcmtm.urdf import URDFError, URDFJoint, URDFLink, read_urdf
 
 # --------------------------------------------------------------------------- helpers
@@ -247,8 +248,9 @@ def test_path_and_pathlike_sources(tmp_path: pathlib.Path) -> None:
 @pytest.mark.parametrize("source", [None, 123, 1.5, ["r.urdf"]],
                          ids=["none", "int", "float", "list"])
 def test_source_type_is_checked(source: object) -> None:
-    with pytest.raises(TypeError, match="source must be a URDF file path \\(str or os.PathLike\\) "
-                                        f"or a URDF XML string, got {type(source).__name__}"):
+    with pytest.raises(TypeError, match="source must be a URDF file path \\(str, bytes or "
+                       f"os.PathLike\\) or a URDF XML document \\(str or bytes\\), got "
+                       f"{type(source).__name__}"):
         read_urdf(source)  # type: ignore[arg-type]
 
 
@@ -256,6 +258,17 @@ def test_bytes_path_source(tmp_path: pathlib.Path) -> None:
     file = tmp_path / "hand.urdf"
     file.write_text(HAND_URDF)
     assert read_urdf(str(file).encode()) == read_urdf(file)
+
+
+def test_bytes_document_source(tmp_path: pathlib.Path) -> None:
+    """The contents of a file opened in binary mode are a document, not a path (they were
+    opened as a file name and printed whole in the error)."""
+    file = tmp_path / "hand.urdf"
+    file.write_text(HAND_URDF)
+    data = file.read_bytes()
+    assert read_urdf(data) == read_urdf(file)
+    assert read_urdf(b"\xef\xbb\xbf \n" + data) == read_urdf(file)
+    assert Model.from_urdf(data).link_names == Model.from_urdf(file).link_names
 
 
 def test_missing_file_names_the_path(tmp_path: pathlib.Path) -> None:

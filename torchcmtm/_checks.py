@@ -339,12 +339,14 @@ def name_digest(*names) -> list[int]:
 
 
 def check_layout(owner: str, parts: dict[str, list[int]], state_dict: dict, key: str,
-                 show: Callable[[str, list[int]], str] = lambda name, v: str(v)) -> None:
+                 show: Callable[[str, list[int]], str] = lambda name, v: str(v),
+                 digests: dict[str, str] | None = None) -> None:
     """Take the layout entry ``key`` out of a checkpoint's ``state_dict`` (a module's own
     copy in ``_load_from_state_dict``) and raise ValueError unless it equals
     :func:`layout_tensor` of the module's ``parts``, naming the parts that differ (their
-    values as ``show`` writes them).  A checkpoint without the entry (saved before layouts
-    were) is not checked."""
+    values as ``show`` writes them; a part in ``digests``, a :func:`name_digest`, by its
+    sentence there).  A checkpoint without the entry (saved before layouts were) is not
+    checked."""
     saved = state_dict.pop(key, None)
     if saved is None:
         return
@@ -359,7 +361,9 @@ def check_layout(owner: str, parts: dict[str, list[int]], state_dict: dict, key:
     for name, values in parts.items():
         theirs = saved[k:k + len(values)].tolist()
         k += len(values)
-        if theirs != values:
+        if theirs != values and digests and name in digests:
+            differ.append(digests[name])
+        elif theirs != values:
             differ.append(f"{name}: {show(name, theirs)} (module: {show(name, values)})")
     raise ValueError(f"{owner}.load_state_dict: the checkpoint is of another layout: "
                      + "; ".join(differ))

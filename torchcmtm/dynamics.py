@@ -63,11 +63,11 @@ def check_f_ext(model: Model, f_ext, batch: torch.Size | None = None, name: str 
     if f_ext is None:
         return None
     if not isinstance(f_ext, Tensor):
-        raise TypeError(f"{name} must be a tensor of shape (*B, {model.n_links}, 6) or None, "
-                        f"got {type(f_ext).__name__}")
+        raise TypeError(f"{name} must be a tensor of shape (*B, n_links, 6) = (*B, "
+                        f"{model.n_links}, 6) or None, got {type(f_ext).__name__}")
     if f_ext.ndim < 2 or f_ext.shape[-2:] != (model.n_links, 6):
-        raise ValueError(f"{name} must be a tensor of shape (*B, {model.n_links}, 6), "
-                         f"got {tuple(f_ext.shape)}")
+        raise ValueError(f"{name} must be a tensor of shape (*B, n_links, 6) = (*B, "
+                         f"{model.n_links}, 6), got {tuple(f_ext.shape)}")
     if f_ext.dtype != model.dtype or f_ext.device != model.device:
         raise TypeError(f"{name} must have the model's dtype {model.dtype} and device "
                         f"{model.device}, got {f_ext.dtype} on {f_ext.device}")

@@ -74,6 +74,12 @@ PARAMS = ("R_off", "p_off", "mass", "com", "inertia", "armature")
 _LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
 
 
+# why a checkpoint's names can differ; it keeps a digest of them, not the names
+_NAMES_DIFFER = ("the joint, link or frame names differ (the checkpoint keeps a digest of "
+                 "them; compare the models' joint_names, link_names and frames: "
+                 "Model.from_urdf and Model.from_pinocchio give one URDF different frames)")
+
+
 class ModelModule(nn.Module):
     """A :class:`~torchcmtm.Model` whose tensors are module buffers or Parameters.
 
@@ -154,7 +160,7 @@ class ModelModule(nn.Module):
         and loads unchecked (``state_dict`` is ``load_state_dict``'s own copy)."""
         state_dict.setdefault(prefix + "armature", torch.zeros_like(self.armature))
         check_layout("ModelModule", self._structure_parts(), state_dict, prefix + "structure",
-                     lambda name, v: "differ" if name == "names" else str(v))
+                     digests={"names": _NAMES_DIFFER})
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 

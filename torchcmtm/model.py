@@ -493,10 +493,20 @@ class Model:
         self.replace(**params)  # validates
         return self._remake(lambda name, t: params.get(name, t))
 
-    def to(self, dtype: torch.dtype | None = None, device=None) -> Model:
+    def to(self, *args, dtype: torch.dtype | None = None, device=None) -> Model:
         """A new model with every tensor in ``dtype`` (a floating torch.dtype) and on
         ``device`` (a torch.device, a device string such as ``"cuda:0"`` or a CUDA index);
-        as :meth:`torch.Tensor.to`, tensors already there are shared, not copied."""
+        as :meth:`torch.Tensor.to`, the two may also be given positionally, in either order
+        (``model.to("cuda")``, ``model.to(torch.float32)``), and tensors already there are
+        shared, not copied."""
+        for arg in args:
+            if isinstance(arg, torch.dtype) and dtype is None:
+                dtype = arg
+            elif not isinstance(arg, torch.dtype) and device is None:
+                device = arg
+            else:
+                raise TypeError(f"Model.to: takes one dtype and one device at most, got "
+                                f"{reprlib.repr(args)} (dtype={dtype!r}, device={device!r})")
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise TypeError(f"Model.to: dtype must be a floating point torch.dtype (e.g. "
                             f"torch.float32), got {reprlib.repr(dtype)}")
@@ -578,9 +588,9 @@ class Model:
     # --- loaders ------------------------------------------------------------------------
 
     @classmethod
-    def from_urdf(cls, source: str | os.PathLike, *, floating_base: bool = False,
+    def from_urdf(cls, source: str | bytes | os.PathLike, *, floating_base: bool = False,
                   mimic: str = "independent", check_inertia: bool = True) -> Model:
-        """Load a URDF file path or XML string (float64).
+        """Load a URDF file path or XML document (str or bytes; float64).
 
         The file is read with a hardened XML parser and pytorch-kinematics' URDF object
         model (:func:`torchcmtm.urdf.read_urdf`); offsets and inertias are the file's own

@@ -443,9 +443,12 @@ class BSplineTrajectory(nn.Module):
         """
         t = _as_time_vector(t)
         dtype, device = self.a_p.dtype, self.a_p.device
-        key = (t._version, dtype, device)
+        # an inference tensor (made under torch.inference_mode) has no version counter: its
+        # bases are not cached
+        key = None if t.is_inference() else (t._version, dtype, device)
         # t may have been set to require grad since it was cached: then the bases are recomputed
-        cached = self._cache is not None and self._cache[0] is t and self._cache[1:4] == key
+        cached = (key is not None and self._cache is not None and self._cache[0] is t
+                  and self._cache[1:4] == key)
         if cached and not t.requires_grad:
             return self._cache[4]
         # checked at t's own precision: a float32 end time such as 0.6f (0.6000000238) is
@@ -458,7 +461,7 @@ class BSplineTrajectory(nn.Module):
         mats = tuple(_basis(tt, self.n_basis, self.degree, self.t0, self.spacing, r).to(
             dtype=dtype, device=device) for r in range(3))
         # not stored from inference mode: inference tensors could not be saved for backward
-        if not t.requires_grad and not torch.is_inference_mode_enabled():
+        if key is not None and not t.requires_grad and not torch.is_inference_mode_enabled():
             self._cache = (t, *key, mats)
         return mats
 

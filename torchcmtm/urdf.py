@@ -80,13 +80,15 @@ class URDFTree:
 
 
 def read_urdf(
-    source: str | os.PathLike, *, mimic: str = "independent", check_inertia: bool = True
+    source: str | bytes | os.PathLike, *, mimic: str = "independent",
+    check_inertia: bool = True
 ) -> URDFTree:
-    """Read and validate a URDF given as a file path or as an XML string.
+    """Read and validate a URDF given as a file path or as an XML document.
 
-    ``source`` is treated as XML when, after stripping leading whitespace (and a byte-order
-    mark), it starts with ``'<'``; otherwise it is a path (a missing file raises
-    :class:`FileNotFoundError`).
+    ``source`` (a str, bytes or path) is treated as XML when, after stripping leading
+    whitespace (and a byte-order mark), it starts with ``'<'`` (bytes: a file's contents
+    read in binary mode, in the encoding its XML declaration names); otherwise it is a path
+    (a missing file raises :class:`FileNotFoundError`).
     Links without ``<inertial>`` are massless; one :class:`UserWarning` names them all.
     Numbers must be ASCII decimal literals, and revolute and prismatic joints need a
     ``<limit>`` with velocity and effort >= 0 (as in Pinocchio's urdfdom); an ``<axis>``
@@ -128,10 +130,13 @@ def read_urdf(
 def _read_bytes(source: str | os.PathLike) -> bytes:
     """Return the document bytes of an XML string or of the file at a path."""
     if not isinstance(source, (str, bytes, os.PathLike)):
-        raise TypeError("source must be a URDF file path (str or os.PathLike) or a URDF XML "
-                        f"string, got {type(source).__name__}")
+        raise TypeError("source must be a URDF file path (str, bytes or os.PathLike) or a URDF "
+                        f"XML document (str or bytes), got {type(source).__name__}")
     if isinstance(source, str) and source.lstrip("\ufeff \t\r\n").startswith("<"):
         return source.encode("utf-8")
+    if isinstance(source, bytes) and source.removeprefix(b"\xef\xbb\xbf").lstrip(
+            b" \t\r\n").startswith(b"<"):
+        return source                                    # a document read in binary mode
     with open(os.fspath(source), "rb") as f:
         return f.read()
 
