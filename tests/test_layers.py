@@ -9,6 +9,7 @@ import pytest
 import robots as rb
 import torch
 import torch.autograd.forward_ad as fwAD
+from torch import nn
 from torch.autograd import gradcheck
 from torch.func import functional_call, grad, hessian, jacfwd, jacrev, vmap
 
@@ -638,11 +639,58 @@ def test_layer_sharing_a_converted_model_module_names_its_gravity_buffer():
     x = tuple(t.float() for t in state(TREE, seed=33))
     layers[0](*x)
     for layer in layers[1:]:
-        with pytest.raises(TypeError, match=r"the layer's gravity buffer has dtype "
+        with pytest.raises(TypeError, match=r"the layer's gravity has dtype "
                                             r"torch\.float64 .* convert this layer too"):
             layer(*x)
         layer.float()
         layer(*x)
+
+
+@pytest.mark.parametrize("layer", ["InverseDynamics", "InverseDynamics_autograd",
+                                   "ForwardDynamics", "TorqueJacobian"])
+def test_a_gravity_parameter_is_learnable(layer):
+    """Given an nn.Parameter, the layers keep it as their parameter ``gravity`` (a gravity
+    that required grad was copied into a buffer without a word, so no gradient reached it):
+    its gradient equals autograd's through the plain functions, and an optimiser moves it."""
+    q, qd, qdd = state(TREE, (3,), seed=40)
+    make, plain = {
+        "InverseDynamics": (lambda g: InverseDynamics(TREE, gravity=g),
+                            lambda g: tc.inverse_dynamics(TREE, q, qd, qdd, gravity=g).tau),
+        "InverseDynamics_autograd": (
+            lambda g: InverseDynamics(TREE, gravity=g, analytical_grad=False),
+            lambda g: tc.inverse_dynamics(TREE, q, qd, qdd, gravity=g).tau),
+        "ForwardDynamics": (lambda g: tc.ForwardDynamics(TREE, gravity=g),
+                            lambda g: tc.forward_dynamics(TREE, q, qd, qdd, gravity=g)),
+        "TorqueJacobian": (lambda g: TorqueJacobian(TREE, gravity=g),
+                           lambda g: tc.torque_jacobian(TREE, q, qd, qdd, gravity=g).dq),
+    }[layer]
+    g0 = torch.tensor([0.3, -0.2, -9.81], dtype=F64)
+    g = nn.Parameter(g0.clone())
+    module = make(g)
+    assert module.gravity is g and [n for n, _ in module.named_parameters()] == ["gravity"]
+    out = module(q, qd, qdd)
+    out = out.dq if layer == "TorqueJacobian" else out
+    (got,) = torch.autograd.grad(out.square().sum(), g)
+    ref_g = g0.clone().requires_grad_(True)
+    (want,) = torch.autograd.grad(plain(ref_g).square().sum(), ref_g)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert got.abs().max() > 1.0
+    opt = torch.optim.SGD(module.parameters(), lr=1e-3)
+    out = module(q, qd, qdd)
+    (out.dq if layer == "TorqueJacobian" else out).square().sum().backward()
+    opt.step()
+    assert not torch.equal(g.detach(), g0) and "gravity" in module.state_dict()
+
+
+def test_a_gravity_that_requires_grad_is_copied_with_a_warning():
+    g = torch.tensor([0.0, 0.0, -9.81], dtype=F64, requires_grad=True)
+    for make in (InverseDynamics, TorqueJacobian, tc.ForwardDynamics):
+        with pytest.warns(UserWarning, match=r"gravity requires grad but is copied as a "
+                                             r"buffer.*nn\.Parameter"):
+            layer = make(TREE, gravity=g)
+        assert not layer.gravity.requires_grad and list(layer.parameters()) == []
+    with pytest.raises(TypeError, match="gravity"):
+        InverseDynamics(TREE, gravity=nn.Parameter(torch.zeros(3)))          # float32
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

@@ -190,7 +190,7 @@ def _model_for(robot: ModelModule, gravity: Tensor | None, **inputs) -> Model:
     against it: a layer holds its own copy of the model, which ``layer.to(...)`` converts
     (converting the Model the layer was built from does not).  Converting the layer is
     suggested only when every tensor input agrees on a floating dtype and a device; else
-    the input that differs is named.  ``gravity`` is the layer's buffer, which can differ
+    the input that differs is named.  ``gravity`` is the layer's own, which can differ
     from the model only when the model's :class:`ModelModule` is shared with a layer that
     was converted alone."""
     model = robot.model()
@@ -207,7 +207,7 @@ def _model_for(robot: ModelModule, gravity: Tensor | None, **inputs) -> Model:
             raise TypeError(f"{have}; convert the layer ({' and '.join(fixes)}) or the inputs")
         raise TypeError(f"{have}; convert {name} to the model's dtype and device")
     if gravity is not None and (gravity.dtype != model.dtype or gravity.device != model.device):
-        raise TypeError(f"the layer's gravity buffer has dtype {gravity.dtype} on "
+        raise TypeError(f"the layer's gravity has dtype {gravity.dtype} on "
                         f"{gravity.device}, but its model has {model.dtype} on {model.device} "
                         "(the layer shares its ModelModule with a layer that was converted "
                         "alone); convert this layer too (layer.to(...))")
@@ -226,9 +226,21 @@ def _gravity_tensor(model: Model, gravity) -> Tensor | None:
     return None if gravity is None else as_vector("gravity", gravity, model, 3)
 
 
-def _gravity_buffer(robot: ModelModule, gravity) -> Tensor | None:
-    g = _gravity_tensor(robot.model(), gravity)
-    return None if g is None else g.detach().clone()
+def _register_gravity(layer: nn.Module, gravity) -> None:
+    """Keep ``gravity`` ((3,) or (*B, 3), a tensor or a sequence; None for none) in ``layer``
+    (whose ``robot`` is set): an :class:`~torch.nn.Parameter` (of the model's dtype and
+    device) as the parameter ``gravity``, learnable and shared with the caller, anything
+    else as the buffer ``gravity``, a detached copy in the model's dtype and device (with a
+    warning where the tensor requires grad: no gradient would reach it)."""
+    g = _gravity_tensor(layer.robot.model(), gravity)
+    if isinstance(gravity, nn.Parameter):
+        layer.register_parameter("gravity", gravity)
+        return
+    if g is not None and g.requires_grad:
+        warnings.warn(f"{type(layer).__name__}: gravity requires grad but is copied as a "
+                      "buffer, so no gradient reaches it; pass an nn.Parameter to learn it",
+                      stacklevel=caller_stacklevel())
+    layer.register_buffer("gravity", None if g is None else g.detach().clone())
 
 
 # --- inverse dynamics with the analytical backward ---------------------------------------------
@@ -500,7 +512,9 @@ class InverseDynamics(nn.Module):
     Args:
         model: a :class:`~torchcmtm.Model`, or a :class:`ModelModule` to share its tensors
             (e.g. learnable inertias) with other layers.
-        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity``; None for none.
+        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity`` (an
+            :class:`~torch.nn.Parameter`: as the learnable parameter ``gravity``); None for
+            none.
         coords, analytical_grad, return_wrenches: as :func:`inverse_dynamics_ad`.
 
     ``forward`` returns ``tau (*B, nv)`` or ``(tau, f_joint (*B, L, 6))``.  Works under
@@ -525,7 +539,7 @@ class InverseDynamics(nn.Module):
         self.coords = _check_coords(coords)
         self.analytical_grad = check_flag("analytical_grad", analytical_grad)
         self.return_wrenches = check_flag("return_wrenches", return_wrenches)
-        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
+        _register_gravity(self, gravity)
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None):
@@ -579,7 +593,8 @@ class TorqueJacobian(nn.Module):
     with ``coords="q"`` they are ``(q, qdot, qddot)`` and the result is the Jacobian of
     ``InverseDynamics(model, coords="q")``; with ``coords="tangent"`` they are
     ``(q, psi, psidot)`` and the derivatives are w.r.t. ``(d theta, d psi, d psidot)``
-    (Pinocchio's ``computeRNEADerivatives``).
+    (Pinocchio's ``computeRNEADerivatives``).  ``gravity`` is kept as in
+    :class:`InverseDynamics`.
     """
 
     def __init__(self, model: Model | ModelModule, *, coords: str = "tangent",
@@ -590,7 +605,7 @@ class TorqueJacobian(nn.Module):
         self.coords = _check_coords(coords)
         self.rows = None if rows is None else \
             index_list("rows", rows, model.n_links, model.joint_index, "joints")
-        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
+        _register_gravity(self, gravity)
 
     def forward(self, q: Tensor, qd: Tensor | None = None, qdd: Tensor | None = None,
                 f_ext: Tensor | None = None) -> Jacobian:

@@ -85,9 +85,9 @@ from .layers import (
     ModelModule,
     _check_axis_constant,
     _function_applies,
-    _gravity_buffer,
     _gravity_tensor,
     _model_for,
+    _register_gravity,
     _robot,
     _with_params,
 )
@@ -430,7 +430,9 @@ class ForwardDynamics(nn.Module):
     Args:
         model: a :class:`~torchcmtm.Model`, or a :class:`~torchcmtm.layers.ModelModule` to
             share (e.g. learnable) tensors with other layers.
-        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity``; None for none.
+        gravity: (3,) or (*B, 3) world gravity, kept as the buffer ``gravity`` (an
+            :class:`~torch.nn.Parameter`: as the learnable parameter ``gravity``); None for
+            none.
         coords, analytical_grad: as :func:`forward_dynamics_ad`.
 
     Returns ``qdd (*B, nv)``.  Reverse mode (``backward``, ``torch.func.grad``/``vjp``/
@@ -446,7 +448,7 @@ class ForwardDynamics(nn.Module):
         _check_coords(coords)
         self.robot = _robot(model)
         self.coords, self.analytical_grad = coords, check_flag("analytical_grad", analytical_grad)
-        self.register_buffer("gravity", _gravity_buffer(self.robot, gravity))
+        _register_gravity(self, gravity)
 
     def forward(self, q: Tensor, qd: Tensor | None, tau: Tensor,
                 f_ext: Tensor | None = None) -> Tensor:
