@@ -6,6 +6,7 @@ parameters (a hand-derived planar arm, the SVD rank, new states)."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pinocchio as pin
@@ -446,6 +447,23 @@ def test_base_parameters_of_a_float32_model_and_random_states_within_limits():
     assert (spread > 0.9).all()
 
 
+def test_base_parameters_of_a_humanoid_with_hands():
+    """Romeo (56 links, fingers): the QR factor's diagonal chose 417 columns of a regressor of
+    rank 395, singular together (cond 1e16, Y_b pi_b 56 % from Y pi).  Now as many as the
+    rank of the regressor of other states, well conditioned, and exact."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                 # massless links, its inertias
+        model = Model.from_urdf(rb.robots_dir() / "romeo_description/urdf/romeo.urdf",
+                                floating_base=True, check_inertia=False)
+    bp = base_parameters(model, generator=torch.Generator().manual_seed(0))
+    q, qd, qdd = _random_states(model, 120, torch.Generator().manual_seed(7))
+    Y = joint_torque_regressor(model, q, qd, qdd)
+    W, pi = Y.flatten(0, 1), inertial_parameters(model)
+    assert bp.independent.numel() == int(torch.linalg.matrix_rank(W)) == 395
+    assert torch.linalg.cond(bp.columns(W)) < 1e3                        # measured 183
+    close(bp.columns(Y) @ bp.reduce(pi), Y @ pi, 1e-12)
+
+
 def test_base_parameters_argument_errors():
     model = _planar_2r()
     with pytest.raises(ValueError, match="n_samples must be at least 40 L / nv = 40"):
@@ -479,6 +497,11 @@ def test_base_parameters_argument_errors():
     W[3, 4] = math.nan
     with pytest.raises(ValueError, match="W contains NaN or Inf values"):
         base_columns(W)
+    with pytest.raises(ValueError, match="W must be a tensor with data .* meta"):
+        base_columns(torch.zeros(30, 20, dtype=F64, device="meta"))
+    for half in (torch.float16, torch.bfloat16):        # bfloat16: 33 of 36 ur5 columns
+        with pytest.raises(TypeError, match="needs a float32 or float64 model, got"):
+            base_parameters(model.to(half))
     bp = base_parameters(model)
     with pytest.raises(ValueError, match=r"pi must have shape \(\*, 20\)"):
         bp.reduce(torch.zeros(30, dtype=F64))

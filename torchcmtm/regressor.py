@@ -254,10 +254,17 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     with columns of the user's own appended, e.g. ``[Y | diag(qd) | diag(sign(qd))]`` for
     viscous and Coulomb friction: any p columns.
 
-    Column k of W is independent when the k-th diagonal entry of the QR factor of W (columns
-    in their order) exceeds ``tol`` times the largest one: it is not a combination of the
-    columns before it.  ``tol`` defaults to the square root of W's machine epsilon (1.5e-8
-    in float64, 3.5e-4 in float32).  ``beta`` is the least-squares solution of
+    The number of base parameters is W's numerical rank: the count of singular values of W
+    with unit columns above ``tol`` times the largest (columns below ``tol`` times the
+    largest column norm are zero).  The columns are chosen in their order (Gautier): column
+    k is independent when its distance from the span of the independent columns before it
+    exceeds ``tau`` times its norm (:func:`_ordered_columns`), ``tau = tol``, raised tenfold
+    until the chosen columns are as many as the rank and their singular values (unit
+    columns) all above ``tol``: a column nearly in the span of those before it can keep the
+    rounding of later, exactly dependent ones above ``tol`` (on Romeo's hands ``tau = tol``
+    chose 417 columns of a regressor of rank 395, singular together).  ``tol`` defaults to
+    the square root of W's machine epsilon (1.5e-8 in float64, 3.5e-4 in float32).  ``beta``
+    is the least-squares solution of
     ``W_b beta = W_d``, with the rounding of exact zeros removed: a column of ``W_d`` below
     ``1e3 eps`` times the largest diagonal entry does not act (its beta column is zero), and
     an entry whose part of its column, ``|beta_ij| |W_b[:, i]|``, is below ``1e3 eps
@@ -275,13 +282,32 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
         raise ValueError(f"W must be a stacked regressor (n, p) with p >= 1 columns and at "
                          f"least as many rows as columns (a regressor Y (*B, nv, 10 L) stacks "
                          f"as Y.flatten(0, -2)), got {tuple(W.shape)}")
+    if W.device.type == "meta":
+        raise ValueError("W must be a tensor with data (it chooses columns by their values), "
+                         "got one on the meta device")
     tol = math.sqrt(torch.finfo(W.dtype).eps) if tol is None else as_real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
-    d = torch.linalg.qr(W, mode="r")[1].diagonal().abs()
-    if not bool(torch.isfinite(d).all()):
+    # the columns' geometry: W^T W = R^T R, on the CPU (the loop below reads every column)
+    R = torch.linalg.qr(W, mode="r")[1].cpu()
+    if not bool(torch.isfinite(R).all()):
         raise ValueError("W contains NaN or Inf values")
-    keep = (d > tol * d.max()).cpu()
+    norms = torch.linalg.vector_norm(R, dim=0)
+    nonzero = norms > tol * norms.max()
+    unit = R[:, nonzero] / norms[nonzero]
+    s = torch.linalg.svdvals(unit)
+    rank = int((s > tol * s[0]).sum()) if s.numel() else 0
+    tau = tol
+    while True:
+        keep = _ordered_columns(R, norms, nonzero, tau)
+        chosen = torch.linalg.svdvals(R[:, keep] / norms[keep])
+        if tau >= 1 or (chosen.numel() == rank
+                        and bool((chosen > tol * chosen[0]).all() if rank else True)):
+            break
+        tau *= 10
+    if chosen.numel() != rank:
+        raise ValueError(f"W: no choice of columns in their order matches its numerical rank "
+                         f"{rank} (tol={tol}); try another tol")
     idx = torch.arange(W.shape[1], device="cpu")          # the indices are kept on the CPU
     ib, id_ = idx[keep], idx[~keep]
     Wb, Wd = W[:, ib.to(W.device)], W[:, id_.to(W.device)]
@@ -289,8 +315,31 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     small = 1e3 * torch.finfo(W.dtype).eps
     norm_d = torch.linalg.vector_norm(Wd, dim=0)
     acts = (beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > small * norm_d) \
-        & (norm_d > small * d.max())
+        & (norm_d > small * norms.max().to(W.device))
     return BaseParameters(ib, id_, torch.where(acts, beta, 0.0))
+
+
+def _ordered_columns(R: Tensor, norms: Tensor, nonzero: Tensor, tau: float) -> Tensor:
+    """Which columns of ``W = Q R`` (``R (p, p)``, the columns' norms ``norms``) are
+    independent in their order: column k is kept when it is ``nonzero`` and its distance
+    from the span of the columns kept before it exceeds ``tau`` times its norm (Gram-Schmidt
+    against the kept columns only, twice for orthogonality).  A bool mask (p,)."""
+    p = R.shape[1]
+    basis = R.new_zeros(R.shape[0], p)
+    keep = torch.zeros(p, dtype=torch.bool, device=R.device)
+    n_kept = 0
+    for k in range(p):
+        if not nonzero[k]:
+            continue
+        v = R[:, k]
+        for _ in range(2):
+            v = v - basis[:, :n_kept] @ (basis[:, :n_kept].T @ v)
+        distance = torch.linalg.vector_norm(v)
+        if distance > tau * norms[k]:
+            basis[:, n_kept] = v / distance
+            n_kept += 1
+            keep[k] = True
+    return keep
 
 
 def _random_states(model: Model, n: int, generator: torch.Generator | None
@@ -325,6 +374,11 @@ def base_parameters(model: Model, *, n_samples: int = 100, gravity=GRAVITY,
         raise ValueError("base_parameters needs a model with data (it samples states within "
                          "the joint limits and factorises their regressors), got one on the "
                          "meta device")
+    if model.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"base_parameters needs a float32 or float64 model, got {model.dtype}: "
+                        "a half-precision model's rounded geometry breaks the exact relations "
+                        "between the regressor's columns by more than a tolerance can tell "
+                        "from real combinations (model.to(torch.float64) converts it)")
     if model.param_batch != torch.Size():
         raise ValueError(f"base_parameters: the model has a parameter batch "
                          f"{tuple(model.param_batch)}; give one model")
