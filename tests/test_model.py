@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import warnings
@@ -12,6 +13,7 @@ import pytest
 import robots as rb
 import torch
 
+import torchcmtm as tc
 import torchcmtm.model as model_module
 from torchcmtm import JointType, Model, ModelBuilder, forward_kinematics, inverse_dynamics
 from torchcmtm._cache import SharedCache
@@ -756,6 +758,53 @@ def test_model_to_accepts_device_strings_and_objects():
               model.to(dtype=torch.float32, device="cpu")):
         assert m.device == torch.device("cpu")
     assert model.to(torch.float32, "cpu").dtype == torch.float32
+
+
+def test_model_constructor_checks_its_tensors():
+    """The Model constructor took R_off (3, 3) of a 6-link arm as a parameter batch of 3 (the
+    torques came back (3, 2)) and other shapes into raw torch errors."""
+    m = rb.torch_model("ur5")
+    args = dict(axis=m.axis, R_off=m.R_off, p_off=m.p_off, mass=m.mass, com=m.com,
+                inertia=m.inertia)
+
+    def build(**change):
+        return Model(m.joint_names, m.link_names, m.parents, m.joint_types,
+                     **{**args, **change})
+
+    tc.inverse_dynamics(build(R_off=m.R_off.expand(2, -1, -1, -1)), torch.zeros(2, 6,
+                                                                             dtype=F64))
+    for change, exc, pattern in (
+            (dict(R_off=torch.eye(3, dtype=F64)), ValueError,
+             r"R_off must have shape \(\*Bm, L, 3, 3\) = \(\*Bm, 6, 3, 3\), got \(3, 3\)"),
+            (dict(mass=m.mass[:5]), ValueError, r"mass must have shape \(\*Bm, L\) = \(\*Bm, 6\)"),
+            (dict(com=m.com.float()), TypeError, "com must have axis' dtype torch.float64"),
+            (dict(inertia=[[0.0]]), TypeError, "inertia must be a floating tensor, got list"),
+            (dict(p_off=m.p_off.long()), TypeError, "p_off must be a floating tensor, got a "
+                                                    "torch.int64 tensor")):
+        with pytest.raises(exc, match=pattern):
+            build(**change)
+
+
+def test_frames_are_checked_where_they_are_used():
+    """A frame put into model.frames by hand is checked when a function reads it (a link out
+    of range gave a bare IndexError, a list p an error inside torch.stack)."""
+    m = copy.copy(rb.torch_model("ur5"))
+    m.frames = dict(m.frames)
+    kin = tc.forward_kinematics(m, torch.zeros(6, dtype=F64))
+    R, p = torch.eye(3, dtype=F64), torch.zeros(3, dtype=F64)
+    for frame, exc, pattern in (
+            (tc.Frame("x", 9, R, p), ValueError, r"link must be a link index in \[-1, 6\)"),
+            (tc.Frame("x", True, R, p), ValueError, "link must be a link index"),
+            (tc.Frame("y", 2, R, p), ValueError, "is named 'y': a frame's key must be its name"),
+            (tc.Frame("x", 2, R, [0.0, 0.0, 0.0]), ValueError,
+             r"p must be a tensor of shape \(3,\), got list"),
+            (tc.Frame("x", 2, R.float(), p), TypeError, "R must have the model's dtype"),
+            ((2, R, p), TypeError, "must be a torchcmtm.Frame, got tuple")):
+        m.frames["x"] = frame
+        with pytest.raises(exc, match=re.escape("model.frames['x']") + ".*" + pattern):
+            tc.frame_motion(m, kin, ["tool0", "x"])
+    m.frames["x"] = tc.Frame("x", 2, R, p)
+    close(tc.frame_motion(m, kin, "x").p[0], kin.p[2], 0)
 
 
 def test_model_to_takes_a_device_or_dtype_positionally_as_tensor_to():

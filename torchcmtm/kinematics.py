@@ -26,7 +26,7 @@ from ._checks import (
     constant_tensor,
 )
 from ._indexing import select
-from .model import JointType, Model
+from .model import JointType, Model, check_frame
 from .spatial import A_inv_rows, A_inv_vec, A_vec, cross, cross_motion, mm, rot, skew, so3_exp
 
 
@@ -384,9 +384,8 @@ def frame_placements(model: Model, frames: Sequence[str] | str
     the model's dtype (and device), and their links (-1: the world); the names checked by
     :func:`frame_names`."""
     check_model(model)
-    fr = [model.frames[f] for f in frame_names(model, frames)]
-    return (torch.stack([f.R for f in fr]).to(model.dtype),
-            torch.stack([f.p for f in fr]).to(model.dtype), [f.link for f in fr])
+    fr = [check_frame(model, f) for f in frame_names(model, frames)]
+    return torch.stack([f.R for f in fr]), torch.stack([f.p for f in fr]), [f.link for f in fr]
 
 
 def frame_motion(model: Model, kin: Kinematics, frames: Sequence[str] | str) -> FrameMotion:

@@ -284,6 +284,8 @@ class Model:
             if not -1 <= par < i:
                 raise ValueError(f"Model: parents[{i}] = {par}; each parent must come before "
                                  "its child (-1 for a root)")
+        _check_tensors(L, axis=(axis, (3,)), R_off=(R_off, (3, 3)), p_off=(p_off, (3,)),
+                       mass=(mass, ()), com=(com, (3,)), inertia=(inertia, (3, 3)))
         self.name = name
         self.joint_names = tuple(joint_names)
         self.link_names = tuple(link_names)
@@ -762,6 +764,49 @@ class Model:
 def _check_str(where: str, arg: str, x) -> None:
     if not isinstance(x, str):
         raise TypeError(f"{where}: {arg} must be a str, got {type(x).__name__}")
+
+
+def _check_tensors(L: int, **tensors: tuple) -> None:
+    """The Model constructor's per-link tensors, ``name=(x, trailing shape)``: each a
+    floating tensor of shape ``(*Bm, L, *trailing)``, of ``axis``' dtype and device (shapes
+    only, no data is read)."""
+    like = tensors["axis"][0]
+    for name, (x, trailing) in tensors.items():
+        if not isinstance(x, Tensor) or not x.is_floating_point():
+            got = f"a {x.dtype} tensor" if isinstance(x, Tensor) else type(x).__name__
+            raise TypeError(f"Model: {name} must be a floating tensor, got {got}")
+        shape = (L, *trailing)
+        if tuple(x.shape[x.ndim - len(shape):]) != shape or x.ndim < len(shape):
+            raise ValueError(f"Model: {name} must have shape (*Bm, L{', ' if trailing else ''}"
+                             f"{', '.join(map(str, trailing))}) = (*Bm, "
+                             f"{', '.join(map(str, shape))}), got {tuple(x.shape)}")
+        if x.dtype != like.dtype or x.device != like.device:
+            raise TypeError(f"Model: {name} must have axis' dtype {like.dtype} and device "
+                            f"{like.device}, got {x.dtype} on {x.device}")
+
+
+def check_frame(model: Model, key: str) -> Frame:
+    """The frame ``model.frames[key]``, checked: a :class:`Frame` named ``key`` on a link of
+    the model (or -1, the world) with ``R (3, 3)`` and ``p (3,)`` of the model's dtype and
+    device (the frames dict can be changed after construction)."""
+    f = model.frames[key]
+    where = f"model.frames[{key!r}]"
+    if not isinstance(f, Frame):
+        raise TypeError(f"{where} must be a torchcmtm.Frame, got {type(f).__name__}")
+    if f.name != key:
+        raise ValueError(f"{where} is named {f.name!r}: a frame's key must be its name")
+    if isinstance(f.link, bool) or not isinstance(f.link, int) \
+            or not -1 <= f.link < model.n_links:
+        raise ValueError(f"{where}: link must be a link index in [-1, {model.n_links}) (-1: the "
+                         f"world), got {f.link!r}")
+    for arg, x, shape in (("R", f.R, (3, 3)), ("p", f.p, (3,))):
+        if not isinstance(x, Tensor) or tuple(x.shape) != shape:
+            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"{where}: {arg} must be a tensor of shape {shape}, got {got}")
+        if x.dtype != model.dtype or x.device != model.device:
+            raise TypeError(f"{where}: {arg} must have the model's dtype {model.dtype} and "
+                            f"device {model.device}, got {x.dtype} on {x.device}")
+    return f
 
 
 def _check_bool(where: str, arg: str, x) -> None:
