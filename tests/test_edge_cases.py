@@ -173,8 +173,17 @@ def test_nan_propagates_by_default_and_raises_under_check_finite():
             tc.inverse_dynamics(model, q, qd, qdd)
         with pytest.raises(ValueError, match="qd contains NaN or Inf"):
             tc.torque_jacobian(model, q.nan_to_num(), qd * float("inf"), qdd)
+        v = torch.zeros(2, 6, dtype=torch_f64)
+        with pytest.raises(ValueError, match="vd contains NaN or Inf"):
+            tc.classical_acceleration(v, v / 0.0)
+        with pytest.raises(ValueError, match="q contains NaN or Inf"):
+            model.q_to_pinocchio(q)
+        q_pin = model.q_to_pinocchio(q.nan_to_num())
+        with pytest.raises(ValueError, match="q_pin contains NaN or Inf"):
+            model.q_from_pinocchio(q_pin * float("nan"))
     # the flag is restored on exit
     assert torch.isnan(tc.inverse_dynamics(model, q, qd, qdd).tau).any()
+    assert torch.isnan(model.q_to_pinocchio(q)).any()
 
 
 def test_check_finite_is_per_thread():

@@ -557,6 +557,14 @@ def test_basis_cache_follows_requires_grad_and_inference_mode():
     assert traj.z.grad is not None
 
 
+def test_times_on_the_meta_device_are_refused_by_name():
+    traj = BSplineTrajectory(12, 3)
+    for call in (lambda: traj(torch.tensor([0.8], device="meta")),
+                 lambda: bspline_basis(torch.zeros(2, device="meta"), 12)):
+        with pytest.raises(ValueError, match="t must be times with values .* meta device"):
+            call()
+
+
 def test_times_made_under_inference_mode():
     """Times made inside torch.inference_mode (a tensor, or a list converted there) have
     no version counter, which the basis cache keys on: they are evaluated uncached."""

@@ -23,6 +23,7 @@ from ._checks import (
     check_broadcast,
     check_floating,
     check_model,
+    check_values,
     constant_tensor,
 )
 from ._indexing import select
@@ -444,6 +445,8 @@ def classical_acceleration(v: Tensor, vd: Tensor) -> Tensor:
     except RuntimeError:
         raise ValueError(f"v of shape {tuple(v.shape)} and vd of shape {tuple(vd.shape)} do "
                          "not broadcast") from None
+    check_values("v", v)
+    check_values("vd", vd)
     u, w = v[..., :3], v[..., 3:]
     return torch.cat((vd[..., :3] + cross(w, u), vd[..., 3:].expand(batch + (3,))), dim=-1)
 

@@ -50,6 +50,7 @@ from ._checks import (
     caller_stacklevel,
     check_flag,
     check_floating,
+    check_values,
     inertia_problem,
 )
 from ._indexing import select
@@ -554,6 +555,7 @@ class Model:
         (Pinocchio's unbounded revolute) use ``(cos q, sin q)``.
         """
         check_floating("q", q, f"(*, {self.nq})", self.nq)
+        check_values("q", q)
         parts = []
         for i, t in enumerate(self.joint_types):
             qi = q[..., self.v_start[i]:self.v_start[i] + self.link_nv[i]]
@@ -571,6 +573,7 @@ class Model:
         """Pinocchio's configuration (*, pin_model.nq) to our q (*, nq)."""
         n_pin = self._nq_pinocchio()
         check_floating("q_pin", q_pin, f"(*, {n_pin})", n_pin)
+        check_values("q_pin", q_pin)
         parts, k = [], 0
         for i, t in enumerate(self.joint_types):
             if t == JointType.SPHERICAL:

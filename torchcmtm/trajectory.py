@@ -125,7 +125,10 @@ def _interval_tolerance(eps: float, n_seg: int, t0: float, spacing: float) -> fl
 def _check_interval(t: Tensor, n_seg: int, t0: float, spacing: float) -> None:
     """ValueError unless every ``t`` lies in ``[t0, t0 + n_seg * spacing]`` up to the
     rounding of ``t``'s own dtype (:func:`_interval_tolerance`; one host sync on
-    accelerators)."""
+    accelerators; times on the meta device, which have no values, are refused)."""
+    if t.device.type == "meta":
+        raise ValueError("t must be times with values (they are checked against the "
+                         "supported interval), got a tensor on the meta device")
     t0, spacing = float(t0), float(spacing)
     xd = (t.detach() - t0) / spacing
     tol = _interval_tolerance(torch.finfo(t.dtype).eps, n_seg, t0, spacing)
