@@ -785,6 +785,25 @@ def test_model_constructor_checks_its_tensors():
             build(**change)
 
 
+def test_model_constructor_checks_axis_limits_and_armature():
+    m = rb.torch_model("ur5")
+
+    def build(**change):
+        kw = {**dict(axis=m.axis, R_off=m.R_off, p_off=m.p_off, mass=m.mass, com=m.com,
+                     inertia=m.inertia), **change}
+        return Model(m.joint_names, m.link_names, m.parents, m.joint_types, **kw)
+
+    with pytest.raises(ValueError, match=r"axis must have shape \(L, 3\) = \(6, 3\)"):
+        build(axis=m.axis.expand(2, -1, -1))
+    with pytest.raises(TypeError, match="armature must have axis' dtype torch.float64"):
+        build(armature=torch.ones(6))
+    with pytest.raises(TypeError, match="q_lower must have axis' dtype .* device cpu, got "
+                                        "torch.float64 on meta"):
+        build(q_lower=torch.zeros(6, dtype=F64, device="meta"))
+    assert m.to("meta", None).device.type == "meta" and m.to(None, torch.float32).dtype == \
+        torch.float32
+
+
 def test_frames_are_checked_where_they_are_used():
     """A frame put into model.frames by hand is checked when a function reads it (a link out
     of range gave a bare IndexError, a list p an error inside torch.stack)."""
@@ -803,8 +822,13 @@ def test_frames_are_checked_where_they_are_used():
         m.frames["x"] = frame
         with pytest.raises(exc, match=re.escape("model.frames['x']") + ".*" + pattern):
             tc.frame_motion(m, kin, ["tool0", "x"])
+        with pytest.raises(exc, match=pattern):
+            tc.ModelModule(m)                           # raw errors inside torch.stack before
+        with pytest.raises(exc, match=pattern):
+            m.to(torch.float32)
     m.frames["x"] = tc.Frame("x", 2, R, p)
     close(tc.frame_motion(m, kin, "x").p[0], kin.p[2], 0)
+    assert tc.ModelModule(m).model().frames["x"].link == 2
 
 
 def test_model_to_takes_a_device_or_dtype_positionally_as_tensor_to():

@@ -431,6 +431,29 @@ def test_base_parameters_of_a_rescaled_robot(name, scale):
     close(bp.reduce(pis)[1], bp.reduce(pis[1]), 0)                 # batched parameters
 
 
+@pytest.mark.parametrize("name", ["panda", "solo12"])
+def test_base_parameters_of_a_float32_robot_scaled_up(name):
+    """Lengths times 100 in float32: column norms 1e8 apart.  A zero test against the
+    largest column norm (instead of the QR factor's largest diagonal entry) took 29 of
+    panda's 90 columns for zero and gave 38 base parameters (2.2 % torque error)."""
+    model = rb.torch_model(name)
+    big = _scaled(model, 100.0).to(torch.float32)
+    bp = base_parameters(big, generator=torch.Generator().manual_seed(0))
+    assert bp.independent.tolist() == base_parameters(model).independent.tolist()
+
+
+def test_base_columns_raises_its_ordering_tolerance_only_past_the_rank():
+    """Columns in order, one nearly in the span of those before it (2e-8) and one weakly
+    independent (1e-7): as many columns as the rank, no error (a rule that also required the
+    chosen columns to be well conditioned raised here)."""
+    W = torch.zeros(10, 5, dtype=F64)
+    W[0, 0] = W[0, 1] = W[1, 2] = W[2, 3] = W[2, 4] = 1.0
+    W[1, 1], W[3, 4] = 2e-8, 1e-7
+    bp = base_columns(W)
+    assert bp.independent.numel() == int(torch.linalg.matrix_rank(W)) == 4
+    close(W[:, bp.independent] @ bp.beta, W[:, bp.dependent], 1e-6)
+
+
 def test_base_parameters_of_a_float32_model_and_random_states_within_limits():
     """A float32 model's rounding is not taken for a combination (tol of its dtype: with
     float64's, panda without gravity had 49 instead of 47); the sampled states respect the

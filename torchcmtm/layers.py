@@ -68,7 +68,7 @@ from .kinematics import (
     link_poses,
     world_motion_at,
 )
-from .model import Frame, Model
+from .model import Frame, Model, check_frame
 
 PARAMS = ("R_off", "p_off", "mass", "com", "inertia", "armature")
 _LIMITS = ("q_lower", "q_upper", "v_limit", "tau_limit")
@@ -118,7 +118,8 @@ class ModelModule(nn.Module):
         self._structure = (model.joint_names, model.link_names, model.parents,
                            model.joint_types)
         self._continuous, self._name = model.continuous, model.name
-        self._frames = tuple((f.name, f.link) for f in model.frames.values())
+        frames = [check_frame(model, key) for key in model.frames]
+        self._frames = tuple((f.name, f.link) for f in frames)
         for name in ("axis",) + _LIMITS:
             self.register_buffer(name, getattr(model, name).detach().clone())
         ignored = [n for n in PARAMS if n not in learnable and getattr(model, n).requires_grad]
@@ -133,7 +134,7 @@ class ModelModule(nn.Module):
                 self.register_parameter(name, nn.Parameter(t))
             else:
                 self.register_buffer(name, t)
-        fr = list(model.frames.values())
+        fr = frames
         kw = dict(dtype=model.dtype, device=model.device)
         self.register_buffer("frame_R", torch.stack([f.R for f in fr]).to(**kw) if fr
                              else torch.zeros(0, 3, 3, **kw))

@@ -287,6 +287,9 @@ class Model:
                                  "its child (-1 for a root)")
         _check_tensors(L, axis=(axis, (3,)), R_off=(R_off, (3, 3)), p_off=(p_off, (3,)),
                        mass=(mass, ()), com=(com, (3,)), inertia=(inertia, (3, 3)))
+        if axis.ndim != 2:
+            raise ValueError(f"Model: axis must have shape (L, 3) = ({L}, 3) (the joint screws "
+                             f"are built from it: no parameter batch), got {tuple(axis.shape)}")
         self.name = name
         self.joint_names = tuple(joint_names)
         self.link_names = tuple(link_names)
@@ -320,6 +323,11 @@ class Model:
                 type(armature).__name__
             raise ValueError(f"Model: armature must be a tensor of shape (*Bm, nv) = "
                              f"(*Bm, {self.nv}), got {got}")
+        for key, x in (("q_lower", q_lower), ("q_upper", q_upper), ("v_limit", v_limit),
+                       ("tau_limit", tau_limit), ("armature", armature)):
+            if x is not None and (x.dtype != axis.dtype or x.device != axis.device):
+                raise TypeError(f"Model: {key} must have axis' dtype {axis.dtype} and device "
+                                f"{axis.device}, got {x.dtype} on {x.device}")
         self.armature = torch.zeros(self.nv, dtype=axis.dtype, device=axis.device) \
             if armature is None else armature
         self.q_lower = unbounded(-1.0) if q_lower is None else q_lower
@@ -503,6 +511,8 @@ class Model:
         (``model.to("cuda")``, ``model.to(torch.float32)``), and tensors already there are
         shared, not copied."""
         for arg in args:
+            if arg is None:
+                continue
             if isinstance(arg, torch.dtype) and dtype is None:
                 dtype = arg
             elif not isinstance(arg, torch.dtype) and device is None:
@@ -526,7 +536,7 @@ class Model:
 
     def _remake(self, fn) -> Model:
         frames = {n: Frame(f.name, f.link, fn("frame", f.R), fn("frame", f.p))
-                  for n, f in self.frames.items()}
+                  for n, f in ((n, check_frame(self, n)) for n in self.frames)}
         return Model(
             self.joint_names, self.link_names, self.parents, self.joint_types,
             fn("axis", self.axis), fn("R_off", self.R_off), fn("p_off", self.p_off),

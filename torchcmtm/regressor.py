@@ -254,17 +254,16 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     with columns of the user's own appended, e.g. ``[Y | diag(qd) | diag(sign(qd))]`` for
     viscous and Coulomb friction: any p columns.
 
-    The number of base parameters is W's numerical rank: the count of singular values of W
-    with unit columns above ``tol`` times the largest (columns below ``tol`` times the
-    largest column norm are zero).  The columns are chosen in their order (Gautier): column
-    k is independent when its distance from the span of the independent columns before it
-    exceeds ``tau`` times its norm (:func:`_ordered_columns`), ``tau = tol``, raised tenfold
-    until the chosen columns are as many as the rank and their singular values (unit
-    columns) all above ``tol``: a column nearly in the span of those before it can keep the
-    rounding of later, exactly dependent ones above ``tol`` (on Romeo's hands ``tau = tol``
-    chose 417 columns of a regressor of rank 395, singular together).  ``tol`` defaults to
-    the square root of W's machine epsilon (1.5e-8 in float64, 3.5e-4 in float32).  ``beta``
-    is the least-squares solution of
+    The columns are chosen in their order (Gautier): column k is independent when its
+    distance from the span of the independent columns before it exceeds ``tau`` times its
+    norm (:func:`_ordered_columns`; columns below ``tol`` times the largest diagonal entry
+    of W's QR factor are zero), ``tau = tol``.  A column nearly in the span of those before
+    it can keep the rounding of later, exactly dependent ones above ``tau`` (on Romeo's
+    hands, 417 columns of a regressor of rank 395, singular together): while more columns
+    are chosen than W's numerical rank (the singular values of W with unit columns above
+    ``tol`` times the largest), ``tau`` is raised tenfold.  ``tol`` defaults to the square
+    root of W's machine epsilon (1.5e-8 in float64, 3.5e-4 in float32).  ``beta`` is the
+    least-squares solution of
     ``W_b beta = W_d``, with the rounding of exact zeros removed: a column of ``W_d`` below
     ``1e3 eps`` times the largest diagonal entry does not act (its beta column is zero), and
     an entry whose part of its column, ``|beta_ij| |W_b[:, i]|``, is below ``1e3 eps
@@ -293,21 +292,15 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     if not bool(torch.isfinite(R).all()):
         raise ValueError("W contains NaN or Inf values")
     norms = torch.linalg.vector_norm(R, dim=0)
-    nonzero = norms > tol * norms.max()
-    unit = R[:, nonzero] / norms[nonzero]
-    s = torch.linalg.svdvals(unit)
+    scale = R.diagonal().abs().max()
+    nonzero = norms > tol * scale
+    s = torch.linalg.svdvals(R[:, nonzero] / norms[nonzero])
     rank = int((s > tol * s[0]).sum()) if s.numel() else 0
     tau = tol
-    while True:
-        keep = _ordered_columns(R, norms, nonzero, tau)
-        chosen = torch.linalg.svdvals(R[:, keep] / norms[keep])
-        if tau >= 1 or (chosen.numel() == rank
-                        and bool((chosen > tol * chosen[0]).all() if rank else True)):
-            break
+    keep = _ordered_columns(R, norms, nonzero, tau)
+    while int(keep.sum()) > rank and tau < 1:
         tau *= 10
-    if chosen.numel() != rank:
-        raise ValueError(f"W: no choice of columns in their order matches its numerical rank "
-                         f"{rank} (tol={tol}); try another tol")
+        keep = _ordered_columns(R, norms, nonzero, tau)
     idx = torch.arange(W.shape[1], device="cpu")          # the indices are kept on the CPU
     ib, id_ = idx[keep], idx[~keep]
     Wb, Wd = W[:, ib.to(W.device)], W[:, id_.to(W.device)]
@@ -315,7 +308,7 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     small = 1e3 * torch.finfo(W.dtype).eps
     norm_d = torch.linalg.vector_norm(Wd, dim=0)
     acts = (beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > small * norm_d) \
-        & (norm_d > small * norms.max().to(W.device))
+        & (norm_d > small * scale.to(W.device))
     return BaseParameters(ib, id_, torch.where(acts, beta, 0.0))
 
 
