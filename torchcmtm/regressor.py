@@ -262,10 +262,11 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     hands, 417 columns of a regressor of rank 395, singular together): while more columns
     are chosen than W's numerical rank (the singular values of W with unit columns above
     ``tol`` times the largest), ``tau`` is raised tenfold.  ``tol`` defaults to the square
-    root of W's machine epsilon (1.5e-8 in float64, 3.5e-4 in float32).  ``beta`` is the
-    least-squares solution of
-    ``W_b beta = W_d``, with the rounding of exact zeros removed: a column of ``W_d`` below
-    ``1e3 eps`` times the largest diagonal entry does not act (its beta column is zero), and
+    root of W's machine epsilon (1.5e-8 in float64, 3.5e-4 in float32).
+
+    ``beta`` is the least-squares solution of ``W_b beta = W_d``, with the rounding of exact
+    zeros removed: a column of ``W_d`` below ``1e3 eps`` times the largest diagonal entry of
+    the QR factor does not act (its beta column is zero), and
     an entry whose part of its column, ``|beta_ij| |W_b[:, i]|``, is below ``1e3 eps
     |W_d[:, j]|`` is zero.  The result is that of the states stacked in W: states that do
     not excite a combination leave it out; :func:`base_parameters` samples generic states
