@@ -65,37 +65,46 @@ def _caller() -> str:
     return f"{lib[-1].filename.rsplit('/', 1)[-1]}:{lib[-1].lineno}" if lib else "test"
 
 
-class HostTraffic(TorchFunctionMode):
-    """Records the watched calls made within the context, with the library line making them."""
+class _Probe(TorchFunctionMode):
+    """Counts in ``calls`` what :meth:`record` returns for each torch call made within the
+    context (None: nothing), and runs the call."""
 
     def __init__(self):
         super().__init__()
         self.calls: Counter = Counter()
 
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        name, kwargs = getattr(func, "__name__", ""), kwargs or {}
-        if (name in WATCHED or _moves(name, args, kwargs)
-                or (name in FACTORIES and "device" not in kwargs)):
-            self.calls[(name, _caller())] += 1
-        return func(*args, **kwargs)
-
-
-class DeviceMix(TorchFunctionMode):
-    """Records the torch calls whose tensor arguments (in lists too, as for ``cat``) lie on
-    more than one device, by function, devices and library line."""
-
-    def __init__(self):
-        super().__init__()
-        self.calls: Counter = Counter()
+    def record(self, func, args, kwargs):
+        raise NotImplementedError
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        key = self.record(func, args, kwargs)
+        if key is not None:
+            self.calls[key] += 1
+        return func(*args, **kwargs)
+
+
+class HostTraffic(_Probe):
+    """Records the watched calls made within the context, with the library line making them."""
+
+    def record(self, func, args, kwargs):
+        name = getattr(func, "__name__", "")
+        if (name in WATCHED or _moves(name, args, kwargs)
+                or (name in FACTORIES and "device" not in kwargs)):
+            return name, _caller()
+        return None
+
+
+class DeviceMix(_Probe):
+    """Records the torch calls whose tensor arguments (in lists too, as for ``cat``) lie on
+    more than one device, by function, devices and library line."""
+
+    def record(self, func, args, kwargs):
         devices = {x.device.type for x in tree_leaves((args, kwargs))
                    if isinstance(x, torch.Tensor)}
         if len(devices) > 1:
-            self.calls[(getattr(func, "__name__", str(func)), tuple(sorted(devices)),
-                        _caller())] += 1
-        return func(*args, **kwargs)
+            return getattr(func, "__name__", str(func)), tuple(sorted(devices)), _caller()
+        return None
 
 
 # the library's autograd Functions, whose forward and backward torch may run without the
@@ -114,17 +123,15 @@ def _entering(mode: TorchFunctionMode, method):
 
 
 @contextlib.contextmanager
-def probing(mode: TorchFunctionMode, monkeypatch: pytest.MonkeyPatch):
+def probing(mode: TorchFunctionMode):
     """Enters ``mode``, and re-enters it inside the library's Functions' forward and backward
-    (see the module doc)."""
-    for cls in FUNCTIONS:
-        for name in ("forward", "backward"):
-            monkeypatch.setattr(cls, name, _entering(mode, getattr(cls, name)))
-    try:
+    (see the module doc); the methods are restored on exit."""
+    with pytest.MonkeyPatch.context() as patch:
+        for cls in FUNCTIONS:
+            for name in ("forward", "backward"):
+                patch.setattr(cls, name, _entering(mode, getattr(cls, name)))
         with mode:
             yield mode
-    finally:
-        monkeypatch.undo()
 
 
 MODEL = build_torch(random_spec(["free", "revolute", "spherical", "prismatic", "revolute",
@@ -200,10 +207,10 @@ CASES = _cases(MODEL)
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_warm_calls_make_no_host_transfers(name, monkeypatch):
+def test_warm_calls_make_no_host_transfers(name):
     call = CASES[name]
     call()                                                    # fills the caches
-    with probing(HostTraffic(), monkeypatch) as traffic:
+    with probing(HostTraffic()) as traffic:
         call()
     assert not traffic.calls, dict(traffic.calls)
 
@@ -212,10 +219,10 @@ META_CASES = _cases(MODEL.to(device="meta"))
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name, monkeypatch):
+def test_cold_and_warm_calls_run_on_a_model_off_the_cpu(name):
     expected = [(x.shape, x.dtype) for x in tensors_in(CASES[name]())]
     for _ in range(2):                        # the first call fills that device's caches
-        with probing(DeviceMix(), monkeypatch) as mix:
+        with probing(DeviceMix()) as mix:
             out = tensors_in(META_CASES[name]())
         assert not mix.calls, dict(mix.calls)
         assert [(x.shape, x.dtype) for x in out] == expected
@@ -267,32 +274,28 @@ def test_the_device_probe_sees_a_cpu_operand_of_any_operator():
                                                   "add"}
 
 
-class _Functions(TorchFunctionMode):
+class _Functions(_Probe):
     """Counts the torch calls made inside each library function, by qualified name."""
 
-    def __init__(self):
-        super().__init__()
-        self.calls: Counter = Counter()
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
+    def record(self, func, args, kwargs):
         frame, names = sys._getframe(1), set()
         while frame is not None:
             if "torchcmtm" in frame.f_code.co_filename:
                 names.add(frame.f_code.co_qualname)
             frame = frame.f_back
         self.calls.update(names)
-        return func(*args, **(kwargs or {}))
+        return None
 
 
 @pytest.mark.parametrize("name, function", [
     ("InverseDynamics_backward", "InverseDynamicsFunction"),
     ("ForwardDynamics_backward", "ForwardDynamicsFunction"),
     ("InverseDynamics_vmap_jacrev", "InverseDynamicsFunction")])
-def test_the_probes_reach_into_the_functions(name, function, monkeypatch):
+def test_the_probes_reach_into_the_functions(name, function):
     methods = {(cls, m): cls.__dict__[m] for cls in FUNCTIONS for m in ("forward", "backward")}
     with _Functions() as plain:
         CASES[name]()
-    with probing(_Functions(), monkeypatch) as probed:
+    with probing(_Functions()) as probed:
         CASES[name]()
     assert plain.calls[f"{function}.backward"] == 0 < probed.calls[f"{function}.backward"]
     if "vmap" in name:                        # the transform hides the Function's forward

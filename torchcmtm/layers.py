@@ -134,11 +134,10 @@ class ModelModule(nn.Module):
                 self.register_parameter(name, nn.Parameter(t))
             else:
                 self.register_buffer(name, t)
-        fr = frames
         kw = dict(dtype=model.dtype, device=model.device)
-        self.register_buffer("frame_R", torch.stack([f.R for f in fr]).to(**kw) if fr
+        self.register_buffer("frame_R", torch.stack([f.R for f in frames]) if frames
                              else torch.zeros(0, 3, 3, **kw))
-        self.register_buffer("frame_p", torch.stack([f.p for f in fr]).to(**kw) if fr
+        self.register_buffer("frame_p", torch.stack([f.p for f in frames]) if frames
                              else torch.zeros(0, 3, **kw))
 
     def _structure_parts(self) -> dict[str, list[int]]:

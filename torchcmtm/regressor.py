@@ -293,7 +293,7 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     if not bool(torch.isfinite(R).all()):
         raise ValueError("W contains NaN or Inf values")
     norms = torch.linalg.vector_norm(R, dim=0)
-    scale = R.diagonal().abs().max()
+    scale = float(R.diagonal().abs().max())
     nonzero = norms > tol * scale
     s = torch.linalg.svdvals(R[:, nonzero] / norms[nonzero])
     rank = int((s > tol * s[0]).sum()) if s.numel() else 0
@@ -309,7 +309,7 @@ def base_columns(W: Tensor, *, tol: float | None = None) -> BaseParameters:
     small = 1e3 * torch.finfo(W.dtype).eps
     norm_d = torch.linalg.vector_norm(Wd, dim=0)
     acts = (beta.abs() * torch.linalg.vector_norm(Wb, dim=0)[:, None] > small * norm_d) \
-        & (norm_d > small * scale.to(W.device))
+        & (norm_d > small * scale)
     return BaseParameters(ib, id_, torch.where(acts, beta, 0.0))
 
 
@@ -318,18 +318,17 @@ def _ordered_columns(R: Tensor, norms: Tensor, nonzero: Tensor, tau: float) -> T
     independent in their order: column k is kept when it is ``nonzero`` and its distance
     from the span of the columns kept before it exceeds ``tau`` times its norm (Gram-Schmidt
     against the kept columns only, twice for orthogonality).  A bool mask (p,)."""
-    p = R.shape[1]
-    basis = R.new_zeros(R.shape[0], p)
-    keep = torch.zeros(p, dtype=torch.bool, device=R.device)
+    basis = R.new_zeros(R.shape)
+    keep = torch.zeros(R.shape[1], dtype=torch.bool, device=R.device)
     n_kept = 0
-    for k in range(p):
-        if not nonzero[k]:
+    for k, (use, norm) in enumerate(zip(nonzero.tolist(), norms.tolist())):
+        if not use:
             continue
         v = R[:, k]
         for _ in range(2):
             v = v - basis[:, :n_kept] @ (basis[:, :n_kept].T @ v)
-        distance = torch.linalg.vector_norm(v)
-        if distance > tau * norms[k]:
+        distance = float(torch.linalg.vector_norm(v))
+        if distance > tau * norm:
             basis[:, n_kept] = v / distance
             n_kept += 1
             keep[k] = True
